@@ -1,0 +1,162 @@
+"""Queue overhead of a distributed meshrag job vs a bare Celery chord of the same shape.
+
+Needs Redis and PostgreSQL on this machine (the integration-test services). Starts one
+meshrag worker per queue and one bare-chord worker per queue, runs the same prompt N times
+distributed (and once embedded), and prints, side by side from the same run:
+
+* per-stage compute seconds (median over runs), retrieval ms per part (median);
+* our wall time, compute time, and overhead = wall − compute;
+* the bare chord's wall time (its overhead: it computes nothing), and the ratio.
+
+    .venv/bin/python benchmarks/queue_overhead.py [--runs 7] [--prompt FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+PG_ADMIN = os.environ.get(
+    "MESHRAG_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+)
+REDIS = os.environ.get("MESHRAG_TEST_REDIS", "redis://127.0.0.1:6379") + "/12"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--prompt", type=Path, help="default: the procedural chair, 8192 points")
+    ap.add_argument("--batch-size", type=int, default=8)
+    args = ap.parse_args()
+
+    import redis
+    from sqlalchemy import create_engine, text
+
+    from schemas import GenerateRequest, JobState
+    from worker.client import Client
+    from worker.config import Settings
+    from worker.devcluster import Cluster
+    from worker.pipeline.samples import chair, sample_surface, write_ply
+
+    tmp = Path(tempfile.mkdtemp(prefix="meshrag-bench-"))
+    prompt_path = args.prompt
+    if prompt_path is None:
+        prompt_path = tmp / "chair.ply"
+        prompt_path.write_bytes(write_ply(sample_surface(chair(0), 8192, seed=0)))
+
+    r = redis.Redis.from_url(REDIS)
+    r.flushdb()
+    dbname = f"meshrag_bench_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{dbname}"'))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
+    env.update(
+        {
+            "MESHRAG_HOME": str(tmp / "home"),
+            "MESHRAG_BLOB_URL": str(tmp / "blobs"),
+            "MESHRAG_DATABASE_URL": PG_ADMIN.rsplit("/", 1)[0] + f"/{dbname}",
+            "MESHRAG_BROKER_URL": REDIS,
+            "MESHRAG_RESULT_BACKEND": REDIS,
+            "BENCH_BROKER_URL": REDIS,
+            "PYTHONPATH": str(ROOT),
+            "PYTHONUNBUFFERED": "1",
+        }
+    )
+    cluster = Cluster(env=env, logs=tmp / "logs")
+    try:
+        client = Client(Settings.from_env(env))
+        client.rt.db.migrate()
+        for q in ("front", "gpu", "finalize"):
+            cluster.start(q, q)
+            cluster.start(f"bare-{q}", f"bench_{q}", app="benchmarks.bare_chord")
+        cluster.wait_ready()
+        os.environ["BENCH_BROKER_URL"] = REDIS
+        from benchmarks.bare_chord import app as bare_app
+
+        prompt = client.upload_prompt(prompt_path)
+        ours: list[dict[str, float]] = []
+        bare: list[float] = []
+        batches = 0
+        print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
+        for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
+            t0 = time.perf_counter()
+            job = client.submit(GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size))
+            st = client.wait(job, timeout=300, poll=0.005)
+            wall = time.perf_counter() - t0
+            if st.state is not JobState.succeeded or st.result is None:
+                raise SystemExit(f"job failed: {st.error}")
+            parts = st.result.parts  # a new seed each run: no blob is a re-write of the last
+            batches = -(-parts // args.batch_size)
+            with client.rt.db.session() as s:
+                from storage import repo
+
+                stats = repo.get_version(s, st.result.asset_id, None).stats
+            # compute = the pipeline's stages; "store" (blob writes, the version commit) is
+            # persistence, so it counts as overhead
+            compute = sum(v for k, v in st.result.stage_seconds.items() if k != "store")
+            in_tasks = sum(st.task_seconds.values())
+            row = {
+                "wall": wall,
+                "compute": compute,
+                "overhead": wall - compute,
+                "in_tasks": in_tasks,
+                "queued": wall - in_tasks,
+                "retrieve_ms": float(stats["retrieve_ms_median"]),
+                **st.result.stage_seconds,
+            }
+
+            run = uuid.uuid4().hex
+            t0 = time.perf_counter()
+            bare_app.send_task("bare.plan", args=[run, batches], queue="bench_front")
+            while not r.exists(f"bare:done:{run}"):
+                time.sleep(0.005)
+            bare_wall = time.perf_counter() - t0
+            if i > 0:
+                ours.append(row)
+                bare.append(bare_wall)
+
+        med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
+        print(f"\nparts {parts}, batches {batches} (batch size {args.batch_size})")
+        print("per-stage compute seconds (median):")
+        for stage in ("load", "segment", "generate", "retrieve", "assemble", "store"):
+            if stage in med:
+                print(f"  {stage:<9} {med[stage]:8.4f}")
+        print(
+            f"retrieval per part, median of job medians: {med['retrieve_ms']:.2f} ms "
+            f"(target < 10 ms)"
+        )
+        bare_med = statistics.median(bare)
+        print("\n                               median s")
+        print(f"  meshrag wall                 {med['wall']:8.4f}")
+        print(f"  meshrag compute (stages)     {med['compute']:8.4f}")
+        print(f"  meshrag inside tasks         {med['in_tasks']:8.4f}")
+        print(
+            f"  overhead = wall - compute    {med['overhead']:8.4f}"
+            f"   {med['overhead'] / bare_med:6.2f}x bare   (queue + DB + blobs + submit)"
+        )
+        print(
+            f"  queued = wall - in tasks     {med['queued']:8.4f}"
+            f"   {med['queued'] / bare_med:6.2f}x bare   (queue hops alone)"
+        )
+        print(f"  bare chord wall              {bare_med:8.4f}   (same shape, no work)")
+        print("  target: overhead within 2x of the bare chord")
+        return 0
+    finally:
+        cluster.stop_all()
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)'))
+        r.flushdb()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

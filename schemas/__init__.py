@@ -1,0 +1,66 @@
+"""The wire contract of meshrag: pydantic models only, nothing heavy.
+
+A web backend imports this package (and ``worker.client``) to submit jobs and read results.
+"""
+
+from schemas.blobs import BlobRef
+from schemas.errors import (
+    Conflict,
+    ErrorCode,
+    ErrorInfo,
+    GenerationFailed,
+    InvalidPrompt,
+    InvalidRequest,
+    MeshragError,
+    NotFound,
+    UnknownPlugin,
+)
+from schemas.jobs import JobEvent, JobResult, JobState, JobStatus, Stage
+from schemas.prompts import PointCloudPrompt, Prompt
+from schemas.requests import GenerateRequest
+from schemas.results import AssetInfo, PartManifest, VersionInfo, VersionManifest
+
+__all__ = [
+    "AssetInfo",
+    "BlobRef",
+    "Conflict",
+    "ErrorCode",
+    "ErrorInfo",
+    "GenerateRequest",
+    "GenerationFailed",
+    "InvalidPrompt",
+    "InvalidRequest",
+    "JobEvent",
+    "JobResult",
+    "JobState",
+    "JobStatus",
+    "MeshragError",
+    "NotFound",
+    "PartManifest",
+    "PointCloudPrompt",
+    "Prompt",
+    "Stage",
+    "UnknownPlugin",
+    "VersionInfo",
+    "VersionManifest",
+    "json_schema",
+]
+
+
+def json_schema() -> dict[str, object]:
+    """JSON Schema of every wire model, keyed by model name (for other languages)."""
+    from pydantic import BaseModel
+    from pydantic.json_schema import models_json_schema
+
+    models: list[type[BaseModel]] = [
+        GenerateRequest,
+        JobStatus,
+        JobResult,
+        JobEvent,
+        ErrorInfo,
+        VersionInfo,
+        VersionManifest,
+        AssetInfo,
+    ]
+    _, defs = models_json_schema([(m, "validation") for m in models], title="meshrag wire contract")
+    return defs

@@ -1,0 +1,28 @@
+"""References to content-addressed blobs."""
+
+from __future__ import annotations
+
+import re
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+class BlobRef(BaseModel):
+    """A pointer to bytes in the blob store: the key is the sha256 of the content."""
+
+    model_config = ConfigDict(frozen=True)
+
+    key: str = Field(description="sha256 hex digest of the content")
+    size: int = Field(ge=0, description="content length in bytes")
+    media_type: str = Field(default="application/octet-stream")
+
+    @field_validator("key")
+    @classmethod
+    def _key_is_sha256(cls, v: str) -> str:
+        if not _SHA256.match(v):
+            raise ValueError(
+                f"blob key must be a 64-character lowercase sha256 hex digest, got {v!r}"
+            )
+        return v

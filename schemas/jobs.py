@@ -1,0 +1,79 @@
+"""Job status and results as the database records them."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import datetime
+from enum import StrEnum
+
+from pydantic import BaseModel, Field
+
+from schemas.blobs import BlobRef
+from schemas.errors import ErrorInfo
+
+
+class JobState(StrEnum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    canceled = "canceled"
+
+    @property
+    def finished(self) -> bool:
+        return self in (JobState.succeeded, JobState.failed, JobState.canceled)
+
+
+class Stage(StrEnum):
+    """Stage names, in job order. ``stage_seconds`` keys are these values."""
+
+    load = "load"
+    segment = "segment"
+    generate = "generate"
+    retrieve = "retrieve"
+    assemble = "assemble"
+    store = "store"
+
+
+class JobResult(BaseModel):
+    asset_id: uuid.UUID
+    version: int = Field(ge=1)
+    version_id: uuid.UUID
+    parent_version: int | None = None
+    mesh: BlobRef
+    manifest: BlobRef
+    parts: int = Field(ge=0)
+    faces: int = Field(ge=0)
+    vertices: int = Field(ge=0)
+    stage_seconds: dict[str, float] = Field(default_factory=dict)
+
+
+class JobStatus(BaseModel):
+    job_id: uuid.UUID
+    asset_id: uuid.UUID | None
+    state: JobState
+    stage: str | None = None
+    progress: float = Field(ge=0.0, le=1.0, default=0.0)
+    attempts: int = 0
+    error: ErrorInfo | None = None
+    result: JobResult | None = None
+    stage_seconds: dict[str, float] = Field(
+        default_factory=dict, description="compute seconds per pipeline stage"
+    )
+    task_seconds: dict[str, float] = Field(
+        default_factory=dict,
+        description="wall seconds inside each task (plan, generate summed over batches, "
+        "finalize); the job's wall time minus these is time spent queued",
+    )
+    created_at: datetime
+    updated_at: datetime
+    finished_at: datetime | None = None
+
+
+class JobEvent(BaseModel):
+    """A progress event: what a UI shows while a job runs."""
+
+    job_id: uuid.UUID
+    stage: str
+    progress: float = Field(ge=0.0, le=1.0)
+    at: datetime

@@ -1,0 +1,59 @@
+"""Versions, manifests and history."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import datetime
+
+from pydantic import BaseModel, Field
+
+from schemas.blobs import BlobRef
+
+
+class PartManifest(BaseModel):
+    """One part of a version: its mesh in the generator's frame and where it sits."""
+
+    index: int = Field(ge=0)
+    mesh: BlobRef = Field(description="part mesh (PLY) in the generator's own frame")
+    transform: list[list[float]] = Field(description="4x4 row-major T_final, part frame -> asset")
+    segment: int = Field(ge=0, description="label of the source segment in the prompt cloud")
+    points: int = Field(ge=0, description="prompt points in the segment")
+    generator: str
+    seed: int
+    faces: int = Field(ge=0)
+    icp_fitness: float | None = None
+    icp_rmse: float | None = None
+
+
+class VersionManifest(BaseModel):
+    asset_id: uuid.UUID
+    version: int = Field(ge=1)
+    parent_version: int | None = None
+    job_id: uuid.UUID | None = None
+    segmenter: str
+    generator: str
+    seed: int
+    prompt: BlobRef | None = None
+    segmentation: BlobRef | None = None
+    parts: list[PartManifest]
+
+
+class VersionInfo(BaseModel):
+    asset_id: uuid.UUID
+    version_id: uuid.UUID
+    number: int
+    parent: int | None
+    job_id: uuid.UUID | None
+    created_at: datetime
+    message: str | None
+    parts: int
+    faces: int
+    mesh: BlobRef
+    manifest: BlobRef
+
+
+class AssetInfo(BaseModel):
+    asset_id: uuid.UUID
+    name: str | None
+    head: int | None
+    created_at: datetime

@@ -1,0 +1,320 @@
+"""Content-addressed blob stores: bytes in, a :class:`~schemas.blobs.BlobRef` out.
+
+Every backend speaks the same :class:`BlobStore` protocol and uses the same layout.
+A blob's key is the lowercase sha256 hex digest (64 characters) of its bytes, and the
+blob lives at ``<root>/<key[0:2]>/<key[2:4]>/<key>``, for example::
+
+    <root>/9f/86/9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08
+
+Because the key is derived from the content, putting the same bytes twice yields the
+same key and is harmless, and ``get`` can (and does) verify that what it read still
+hashes to the key it was asked for.
+
+Backends:
+
+* :class:`LocalBlobStore` — a directory on a local file system; writes are atomic
+  (temp file in the same directory, ``fsync``, ``os.replace``).
+* :class:`FsspecBlobStore` — any fsspec URL, meant for ``s3://bucket/prefix`` through
+  s3fs (install the ``s3`` extra). ``MESHRAG_S3_ENDPOINT_URL`` points it at an
+  S3-compatible server (MinIO, moto, ...); credentials come from the usual
+  ``AWS_ACCESS_KEY_ID`` / ``AWS_SECRET_ACCESS_KEY`` chain that s3fs/botocore reads.
+
+:func:`blob_store_from_url` picks a backend from a URL.
+
+Only the bytes are stored; the media type travels in the returned ``BlobRef`` (and, on
+S3, is also set as the object's ``Content-Type``), so ``get`` returns bytes only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+from urllib.parse import unquote, urlsplit
+
+from schemas.blobs import BlobRef
+from schemas.errors import NotFound
+
+__all__ = [
+    "ENDPOINT_ENV",
+    "BlobStore",
+    "CorruptBlob",
+    "FsspecBlobStore",
+    "InvalidBlobKey",
+    "LocalBlobStore",
+    "blob_key",
+    "blob_store_from_url",
+]
+
+#: Environment variable naming an S3-compatible endpoint (e.g. ``http://127.0.0.1:9000``).
+ENDPOINT_ENV = "MESHRAG_S3_ENDPOINT_URL"
+
+DEFAULT_MEDIA_TYPE = "application/octet-stream"
+
+_KEY_RE = re.compile(r"^[0-9a-f]{64}$")
+_S3_PROTOCOLS = frozenset({"s3", "s3a"})
+
+
+class CorruptBlob(ValueError):
+    """The bytes stored under a key no longer hash to that key."""
+
+
+class InvalidBlobKey(ValueError):
+    """A key that is not a 64-character lowercase sha256 hex digest."""
+
+
+@runtime_checkable
+class BlobStore(Protocol):
+    """What every blob backend offers.
+
+    Attributes:
+        url: where the store lives, as a URL ``blob_store_from_url`` accepts
+            (``file:///abs/path`` or ``s3://bucket/prefix``).
+    """
+
+    url: str
+
+    def put(self, data: bytes, media_type: str = DEFAULT_MEDIA_TYPE) -> BlobRef:
+        """Store ``data``; return its ref (key = sha256 hex, size = ``len(data)``).
+
+        Idempotent: the same bytes always give the same key and may be put any number
+        of times.
+        """
+        ...
+
+    def get(self, ref_or_key: BlobRef | str) -> bytes:
+        """Return the bytes stored under a ref or key.
+
+        Raises:
+            NotFound: nothing is stored under the key (the message names the key).
+            CorruptBlob: what is stored no longer hashes to the key.
+            InvalidBlobKey: the key is not a sha256 hex digest.
+        """
+        ...
+
+    def exists(self, key: str) -> bool:
+        """Whether a blob is stored under ``key`` (its content is not verified)."""
+        ...
+
+    def delete(self, key: str) -> None:
+        """Remove the blob under ``key``; deleting a missing key is a no-op."""
+        ...
+
+
+def blob_key(data: bytes) -> str:
+    """The content address of ``data``: its sha256 digest as 64 lowercase hex chars."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def _check_key(key: str) -> str:
+    if not isinstance(key, str) or not _KEY_RE.match(key):
+        raise InvalidBlobKey(
+            f"blob key must be a 64-character lowercase sha256 hex digest, got {key!r}"
+        )
+    return key
+
+
+def _key_of(ref_or_key: BlobRef | str) -> str:
+    return _check_key(ref_or_key.key if isinstance(ref_or_key, BlobRef) else ref_or_key)
+
+
+def _relative_parts(key: str) -> tuple[str, str, str]:
+    """``(key[0:2], key[2:4], key)``: the sharded location of a blob under the root."""
+    return key[0:2], key[2:4], key
+
+
+def _verified(key: str, data: bytes, where: str) -> bytes:
+    actual = blob_key(data)
+    if actual != key:
+        raise CorruptBlob(
+            f"corrupt blob {key} in {where}: stored bytes ({len(data)} bytes) hash to {actual}"
+        )
+    return data
+
+
+def _fsync_dir(path: Path) -> None:
+    """Flush a directory entry to disk; a no-op where directories can't be opened."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class LocalBlobStore:
+    """Blobs as files under ``root/ab/cd/<key>`` on a local file system.
+
+    ``root`` is made absolute (``~`` expanded) and created on the first ``put``.
+    Writes go to a temp file (``.<key>.<random>.tmp``) in the blob's own directory,
+    which is fsynced and then renamed over the key with ``os.replace``; a crash can
+    leave such a temp file behind but never a half-written blob under its key.
+    ``put`` always rewrites the blob, so putting good bytes again repairs a corrupt
+    copy. Files are written with mode ``0o644``.
+    """
+
+    def __init__(self, root: Path | str) -> None:
+        self.root: Path = Path(root).expanduser().resolve()
+        self.url: str = self.root.as_uri()
+
+    def __repr__(self) -> str:
+        return f"LocalBlobStore({str(self.root)!r})"
+
+    def path_for(self, key: str) -> Path:
+        """Where the blob for ``key`` lives (whether or not it exists)."""
+        return self.root.joinpath(*_relative_parts(_check_key(key)))
+
+    def put(self, data: bytes, media_type: str = DEFAULT_MEDIA_TYPE) -> BlobRef:
+        data = bytes(data)
+        key = blob_key(data)
+        dest = self.path_for(key)
+        directory = dest.parent
+        new_dirs = [d for d in (self.root, directory.parent, directory) if not d.is_dir()]
+        directory.mkdir(parents=True, exist_ok=True)
+
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=directory)
+        tmp = Path(tmp_name)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fchmod(fh.fileno(), 0o644)
+                os.fsync(fh.fileno())
+            os.replace(tmp, dest)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
+        # Make the rename durable, and the entries of any directories just created.
+        for d in dict.fromkeys([directory, *(n.parent for n in new_dirs)]):
+            _fsync_dir(d)
+        return BlobRef(key=key, size=len(data), media_type=media_type)
+
+    def get(self, ref_or_key: BlobRef | str) -> bytes:
+        key = _key_of(ref_or_key)
+        try:
+            data = self.path_for(key).read_bytes()
+        except FileNotFoundError:
+            raise NotFound(f"blob {key} not found in {self.url}") from None
+        return _verified(key, data, self.url)
+
+    def exists(self, key: str) -> bool:
+        return self.path_for(key).is_file()
+
+    def delete(self, key: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path_for(key).unlink()
+
+
+class FsspecBlobStore:
+    """Blobs under an fsspec URL, typically ``s3://bucket/prefix`` (needs s3fs).
+
+    Args:
+        url: ``protocol://bucket[/prefix]``; a trailing slash is ignored.
+        storage_options: passed to ``fsspec.filesystem``. For S3, when
+            ``MESHRAG_S3_ENDPOINT_URL`` is set and ``client_kwargs`` carries no
+            ``endpoint_url`` of its own, the variable's value is used as the endpoint.
+            The caller's dict is not modified.
+
+    Objects live at ``<bucket>/<prefix>/ab/cd/<key>``. An S3 PUT is atomic, so no
+    temp-object dance is needed; ``put`` always uploads (repairing a corrupt copy)
+    and sets the object's ``Content-Type`` to ``media_type``.
+    """
+
+    def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
+        import fsspec  # imported here so this module loads without fsspec/s3fs
+
+        parts = urlsplit(url)
+        protocol = parts.scheme.lower()
+        if not protocol or not parts.netloc:
+            raise ValueError(f"blob store URL must look like s3://bucket/prefix, got {url!r}")
+        prefix = parts.path.strip("/")
+        base = f"{parts.netloc}/{prefix}" if prefix else parts.netloc
+
+        options: dict[str, Any] = dict(storage_options or {})
+        if protocol in _S3_PROTOCOLS:
+            client_kwargs = dict(options.get("client_kwargs") or {})
+            endpoint = os.environ.get(ENDPOINT_ENV)
+            if endpoint and "endpoint_url" not in client_kwargs:
+                client_kwargs["endpoint_url"] = endpoint
+            if client_kwargs:
+                options["client_kwargs"] = client_kwargs
+
+        self.protocol: str = protocol
+        self.base: str = base
+        self.url: str = f"{protocol}://{base}"
+        self.storage_options: dict[str, Any] = options
+        self.fs: Any = fsspec.filesystem(protocol, **options)
+
+    def __repr__(self) -> str:
+        return f"FsspecBlobStore({self.url!r})"
+
+    def path_for(self, key: str) -> str:
+        """The fsspec path (no protocol) of the blob for ``key``."""
+        return "/".join((self.base, *_relative_parts(_check_key(key))))
+
+    def put(self, data: bytes, media_type: str = DEFAULT_MEDIA_TYPE) -> BlobRef:
+        data = bytes(data)
+        key = blob_key(data)
+        extra: dict[str, Any] = {}
+        if self.protocol in _S3_PROTOCOLS:
+            extra["ContentType"] = media_type
+        self.fs.pipe_file(self.path_for(key), data, **extra)
+        return BlobRef(key=key, size=len(data), media_type=media_type)
+
+    def get(self, ref_or_key: BlobRef | str) -> bytes:
+        key = _key_of(ref_or_key)
+        try:
+            data = self.fs.cat_file(self.path_for(key))
+        except FileNotFoundError:
+            raise NotFound(f"blob {key} not found in {self.url}") from None
+        return _verified(key, bytes(data), self.url)
+
+    def exists(self, key: str) -> bool:
+        path = self.path_for(key)
+        self.fs.invalidate_cache(path)
+        return bool(self.fs.exists(path))
+
+    def delete(self, key: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.rm_file(self.path_for(key))
+
+
+def blob_store_from_url(url: str) -> BlobStore:
+    """Open the blob store a URL names.
+
+    * ``file:///abs/path`` (or ``file://localhost/abs/path``) or a plain path such as
+      ``/var/lib/meshrag/blobs`` or ``./blobs`` → :class:`LocalBlobStore`;
+    * ``s3://bucket[/prefix]`` → :class:`FsspecBlobStore` (needs the ``s3`` extra).
+
+    Raises:
+        ValueError: the URL is empty, has another scheme, or is malformed; the message
+            names the URL and the supported schemes.
+    """
+    supported = "file:// (or a plain path), s3://"
+    if not url or not url.strip():
+        raise ValueError(f"empty blob store URL; supported: {supported}")
+    if "://" not in url:
+        return LocalBlobStore(Path(url))
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    if scheme == "file":
+        if parts.netloc not in ("", "localhost"):
+            raise ValueError(
+                f"file blob store URL must be file:///absolute/path (no host), got {url!r}"
+            )
+        if not parts.path:
+            raise ValueError(f"file blob store URL has no path: {url!r}")
+        return LocalBlobStore(Path(unquote(parts.path)))
+    if scheme == "s3":
+        if not parts.netloc:
+            raise ValueError(f"s3 blob store URL has no bucket: {url!r}")
+        return FsspecBlobStore(url)
+    raise ValueError(f"unsupported blob store URL {url!r}; supported: {supported}")

@@ -1,0 +1,367 @@
+"""Data access for jobs, parts, assets and versions. Functions take an open Session.
+
+Nothing here knows Celery or the pipeline: the worker's stage functions call these.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from sqlalchemy import bindparam, delete, func, insert, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from schemas.blobs import BlobRef
+from schemas.errors import Conflict, ErrorInfo, InvalidRequest, NotFound
+from schemas.jobs import JobState
+from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
+
+FINISHED = tuple(s.value for s in JobState if s.finished)
+
+
+def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
+    """Remember blobs the database refers to: one INSERT … ON CONFLICT DO NOTHING."""
+    rows = {r.key: {"key": r.key, "size": r.size, "media_type": r.media_type} for r in refs}
+    if not rows:
+        return
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert as pg_insert
+
+        session.execute(pg_insert(Blob).values(list(rows.values())).on_conflict_do_nothing())
+    elif dialect == "sqlite":
+        from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+
+        session.execute(sqlite_insert(Blob).values(list(rows.values())).on_conflict_do_nothing())
+    else:
+        for key, row in rows.items():
+            if session.get(Blob, key) is None:
+                session.add(Blob(**row))
+        session.flush()
+
+
+def record_blob(session: Session, ref: BlobRef) -> None:
+    """Remember a blob the database refers to (idempotent)."""
+    record_blobs(session, [ref])
+
+
+def blob_ref(session: Session, key: str) -> BlobRef:
+    blob = session.get(Blob, key)
+    if blob is None:
+        raise NotFound(f"blob {key} is not recorded in the database")
+    return BlobRef(key=blob.key, size=blob.size, media_type=blob.media_type)
+
+
+# -- assets -------------------------------------------------------------------------------
+
+
+def create_asset(session: Session, name: str | None) -> Asset:
+    asset = Asset(name=name)
+    session.add(asset)
+    session.flush()
+    return asset
+
+
+def get_asset(session: Session, asset_id: uuid.UUID) -> Asset:
+    asset = session.get(Asset, asset_id)
+    if asset is None:
+        raise NotFound(f"asset {asset_id} does not exist")
+    return asset
+
+
+def versions(session: Session, asset_id: uuid.UUID) -> Sequence[AssetVersion]:
+    get_asset(session, asset_id)
+    return session.scalars(
+        select(AssetVersion).where(AssetVersion.asset_id == asset_id).order_by(AssetVersion.number)
+    ).all()
+
+
+def get_version(session: Session, asset_id: uuid.UUID, number: int | None) -> AssetVersion:
+    """Version ``number`` of the asset, or its head when ``number`` is None."""
+    asset = get_asset(session, asset_id)
+    if number is None:
+        if asset.head_version_id is None:
+            raise NotFound(f"asset {asset_id} has no versions yet")
+        head = session.get(AssetVersion, asset.head_version_id)
+        assert head is not None
+        return head
+    version = session.scalars(
+        select(AssetVersion).where(AssetVersion.asset_id == asset_id, AssetVersion.number == number)
+    ).one_or_none()
+    if version is None:
+        raise NotFound(f"asset {asset_id} has no version {number}")
+    return version
+
+
+def commit_version(
+    session: Session,
+    *,
+    asset_id: uuid.UUID,
+    job_id: uuid.UUID | None,
+    write_blobs: Callable[[int, int | None], tuple[BlobRef, BlobRef]],
+    stats: dict[str, Any],
+    message: str | None,
+    expected_head: uuid.UUID | str | None = "any",
+) -> AssetVersion:
+    """Insert the asset's next version and move its head to it by compare-and-swap.
+
+    ``write_blobs(number, parent_number) -> (mesh, manifest)`` is called once the number is
+    known (the manifest records it). ``expected_head="any"`` takes whatever head is current
+    as the parent; a version id (or None for "no versions yet") must still be the head,
+    else :class:`Conflict`. The asset row is locked (``FOR UPDATE`` on PostgreSQL; SQLite
+    serializes writers) so numbers stay gapless and unique.
+    """
+    asset = session.scalars(
+        select(Asset).where(Asset.id == asset_id).with_for_update()
+    ).one_or_none()
+    if asset is None:
+        raise NotFound(f"asset {asset_id} does not exist")
+    head_id = asset.head_version_id
+    if expected_head != "any" and expected_head != head_id:
+        raise Conflict(
+            f"asset {asset_id} head moved: expected {expected_head}, found {head_id}; "
+            "rebase the edit on the new head or ask for a branch"
+        )
+    parent = session.get(AssetVersion, head_id) if head_id else None
+    number = (
+        session.scalar(
+            select(func.coalesce(func.max(AssetVersion.number), 0)).where(
+                AssetVersion.asset_id == asset_id
+            )
+        )
+        or 0
+    ) + 1
+    mesh, manifest = write_blobs(number, parent.number if parent else None)
+    record_blob(session, mesh)
+    record_blob(session, manifest)
+    version = AssetVersion(
+        asset_id=asset_id,
+        number=number,
+        parent_id=parent.id if parent else None,
+        job_id=job_id,
+        mesh_key=mesh.key,
+        manifest_key=manifest.key,
+        stats=stats,
+        message=message,
+    )
+    session.add(version)
+    try:
+        session.flush()
+    except IntegrityError as exc:  # a concurrent writer took the number
+        raise Conflict(f"version {number} of asset {asset_id} was taken concurrently") from exc
+    moved = session.execute(
+        update(Asset)
+        .where(
+            Asset.id == asset_id,
+            Asset.head_version_id.is_(head_id)
+            if head_id is None
+            else Asset.head_version_id == head_id,
+        )
+        .values(head_version_id=version.id, updated_at=utcnow())
+    )
+    if moved.rowcount != 1:  # type: ignore[attr-defined]
+        raise Conflict(f"asset {asset_id} head moved while version {number} was written")
+    return version
+
+
+# -- jobs ---------------------------------------------------------------------------------
+
+
+def create_job(
+    session: Session,
+    *,
+    request: dict[str, Any],
+    request_hash: str,
+    asset_id: uuid.UUID | None,
+    idempotency_key: str | None,
+    priority: int,
+    kind: str = "generate",
+) -> tuple[Job, bool]:
+    """Insert a queued job; with an idempotency key already used, return that job instead.
+
+    Returns (job, created). The same key with a different request is refused.
+    """
+    if idempotency_key is not None:
+        existing = session.scalars(
+            select(Job).where(Job.idempotency_key == idempotency_key)
+        ).one_or_none()
+        if existing is not None:
+            if existing.request_hash != request_hash:
+                raise InvalidRequest(
+                    f"idempotency key {idempotency_key!r} was used for a different request "
+                    f"(job {existing.id})"
+                )
+            return existing, False
+    job = Job(
+        kind=kind,
+        status=JobState.queued.value,
+        request=request,
+        request_hash=request_hash,
+        asset_id=asset_id,
+        idempotency_key=idempotency_key,
+        priority=priority,
+        progress=0.0,
+        attempts=0,
+        stage_seconds={},
+        task_seconds={},
+    )
+    session.add(job)
+    session.flush()
+    return job, True
+
+
+def get_job(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> Job:
+    stmt = select(Job).where(Job.id == job_id)
+    if lock:
+        stmt = stmt.with_for_update()
+    job = session.scalars(stmt).one_or_none()
+    if job is None:
+        raise NotFound(f"job {job_id} does not exist")
+    return job
+
+
+def start_stage(session: Session, job_id: uuid.UUID, stage: str, progress: float = 0.0) -> bool:
+    """Mark the job running in ``stage``; False if it already finished (do no more work)."""
+    now = utcnow()
+    res = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status.not_in(FINISHED))
+        .values(
+            status=JobState.running.value,
+            stage=stage,
+            progress=progress,
+            updated_at=now,
+            started_at=func.coalesce(Job.started_at, now),
+        )
+    )
+    return bool(res.rowcount)  # type: ignore[attr-defined]
+
+
+def _merged(old: dict[str, Any] | None, new: dict[str, float]) -> dict[str, float]:
+    out = {k: float(v) for k, v in (old or {}).items()}
+    for k, v in new.items():
+        out[str(k)] = round(out.get(str(k), 0.0) + float(v), 6)
+    return out
+
+
+def add_seconds(
+    session: Session,
+    job_id: uuid.UUID,
+    stages: dict[str, float] | None = None,
+    tasks: dict[str, float] | None = None,
+    **values: Any,
+) -> dict[str, float]:
+    """Add compute seconds per stage and wall seconds per task (summed over batches), and
+    set any other job columns given, in one locked read and one UPDATE. Returns the
+    job's stage seconds after the addition."""
+    row = session.execute(
+        select(Job.stage_seconds, Job.task_seconds).where(Job.id == job_id).with_for_update()
+    ).one_or_none()
+    if row is None:
+        raise NotFound(f"job {job_id} does not exist")
+    if stages:
+        values["stage_seconds"] = _merged(row.stage_seconds, stages)
+    if tasks:
+        values["task_seconds"] = _merged(row.task_seconds, tasks)
+    if values:
+        session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow(), **values))
+    return dict(values.get("stage_seconds", row.stage_seconds or {}))
+
+
+def add_stage_seconds(session: Session, job_id: uuid.UUID, seconds: dict[str, float]) -> None:
+    add_seconds(session, job_id, stages=seconds)
+
+
+def bump_attempts(session: Session, job_id: uuid.UUID) -> int:
+    job = get_job(session, job_id, lock=True)
+    job.attempts = (job.attempts or 0) + 1
+    return job.attempts
+
+
+def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any]) -> None:
+    session.execute(
+        update(Job)
+        .where(Job.id == job_id)
+        .values(
+            status=JobState.succeeded.value,
+            stage=None,
+            progress=1.0,
+            result=result,
+            error=None,
+            finished_at=utcnow(),
+            updated_at=utcnow(),
+        )
+    )
+
+
+def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:
+    """Mark the job failed unless it already finished. Returns whether it changed."""
+    res = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status.not_in(FINISHED))
+        .values(
+            status=JobState.failed.value,
+            error=error.model_dump(mode="json"),
+            finished_at=utcnow(),
+            updated_at=utcnow(),
+        )
+    )
+    return bool(res.rowcount)  # type: ignore[attr-defined]
+
+
+# -- parts --------------------------------------------------------------------------------
+
+
+def add_parts(session: Session, job_id: uuid.UUID, parts: Sequence[dict[str, Any]]) -> None:
+    """Replace the job's parts (a re-run of plan rewrites the same rows): two statements."""
+    session.execute(delete(Part).where(Part.job_id == job_id))
+    if parts:
+        now = utcnow()
+        session.execute(
+            insert(Part),
+            [
+                {"id": uuid.uuid4(), "job_id": job_id, "status": "pending", "updated_at": now, **p}
+                for p in parts
+            ],
+        )
+
+
+def update_parts(session: Session, job_id: uuid.UUID, updates: dict[int, dict[str, Any]]) -> None:
+    """Set columns on the job's parts by index, in one executemany."""
+    if not updates:
+        return
+    keys = sorted({k for u in updates.values() for k in u})
+    stmt = (
+        update(Part.__table__)  # type: ignore[arg-type]
+        .where(Part.__table__.c.job_id == bindparam("b_job"))
+        .where(Part.__table__.c.index == bindparam("b_index"))
+        .values({k: bindparam(f"v_{k}") for k in [*keys, "updated_at"]})
+    )
+    now = utcnow()
+    rows = [
+        {"b_job": job_id, "b_index": i, "v_updated_at": now, **{f"v_{k}": u.get(k) for k in keys}}
+        for i, u in updates.items()
+    ]
+    session.execute(stmt, rows)
+
+
+def parts_of(session: Session, job_id: uuid.UUID, batch: int | None = None) -> Sequence[Part]:
+    stmt = select(Part).where(Part.job_id == job_id)
+    if batch is not None:
+        stmt = stmt.where(Part.batch == batch)
+    return session.scalars(stmt.order_by(Part.index)).all()
+
+
+def generation_progress(session: Session, job_id: uuid.UUID) -> float:
+    total, done = session.execute(
+        select(func.count(), func.count().filter(Part.status != "pending")).where(
+            Part.job_id == job_id
+        )
+    ).one()
+    return float(done) / float(total) if total else 1.0
+
+
+def find_job_by_key(session: Session, idempotency_key: str) -> Job | None:
+    return session.scalars(select(Job).where(Job.idempotency_key == idempotency_key)).one_or_none()

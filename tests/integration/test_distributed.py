@@ -1,0 +1,145 @@
+"""The same job end to end on real Redis, PostgreSQL and one celery worker per queue."""
+
+from __future__ import annotations
+
+import io
+import threading
+import uuid
+from pathlib import Path
+
+import pytest
+import trimesh
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+
+from schemas import Conflict, GenerateRequest, JobState, PointCloudPrompt
+from storage import repo
+from storage.db import Database
+from storage.models import AssetVersion, Base
+from worker.client import Client
+from worker.config import Settings
+from worker.devcluster import Cluster
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def dclient(cluster: Cluster) -> Client:
+    return Client(Settings.from_env(cluster.env))
+
+
+def test_distributed_job_matches_embedded(dclient: Client, chair_ply: Path, tmp_path: Path) -> None:
+    prompt = dclient.upload_prompt(chair_ply)
+    job = dclient.submit(GenerateRequest(prompt=prompt, asset_name="chair", seed=3))
+    first = dclient.status(job)
+    assert first.state in (JobState.queued, JobState.running)
+    st = dclient.wait(job, timeout=180)
+    assert st.state is JobState.succeeded, st.error
+    assert st.result is not None and st.result.version == 1 and st.result.parts > 1
+    scene = trimesh.load(io.BytesIO(dclient.rt.blobs.get(st.result.mesh)), file_type="glb")
+    assert len(scene.graph.nodes_geometry) == st.result.parts
+
+    embedded = Client(Settings.from_env({"MESHRAG_HOME": str(tmp_path / "embedded")}))
+    assert embedded.settings.embedded
+    eprompt = embedded.upload_prompt(chair_ply)
+    est = embedded.wait(embedded.submit(GenerateRequest(prompt=eprompt, seed=3)), timeout=120)
+    assert est.state is JobState.succeeded, est.error
+    assert est.result is not None
+    assert est.result.parts == st.result.parts
+    assert est.result.faces == st.result.faces
+
+    st2 = dclient.wait(
+        dclient.submit(GenerateRequest(prompt=prompt, asset_id=st.result.asset_id, seed=3)),
+        timeout=180,
+    )
+    assert st2.state is JobState.succeeded, st2.error
+    assert st2.result is not None
+    assert (st2.result.version, st2.result.parent_version) == (2, 1)
+    assert [(v.number, v.parent) for v in dclient.history(st.result.asset_id)] == [
+        (1, None),
+        (2, 1),
+    ]
+
+
+def test_worker_side_failure_ends_failed_without_a_version(dclient: Client, tmp_path: Path) -> None:
+    import numpy as np
+
+    pts = np.random.default_rng(0).normal(size=(300, 3))
+    pts[7, 0] = np.inf
+    buf = io.BytesIO()
+    np.save(buf, pts)
+    ref = dclient.rt.blobs.put(buf.getvalue())
+    job = dclient.submit(
+        GenerateRequest(prompt=PointCloudPrompt(blob=ref, format="npy")), validate=False
+    )
+    st = dclient.wait(job, timeout=120)
+    assert st.state is JobState.failed
+    assert st.error is not None and "inf" in st.error.message.lower()
+    with dclient.rt.db.session() as s:
+        assert s.query(AssetVersion).filter(AssetVersion.job_id == job).count() == 0
+
+
+def test_postgres_schema_matches_models(pg_url: str) -> None:
+    db = Database(pg_url)
+    db.migrate()
+    with db.engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+    db.dispose()
+
+
+def test_concurrent_compare_and_swap_on_postgres(pg_url: str) -> None:
+    """Ten writers on the same base: one moves the head, nine get a clear conflict."""
+    from schemas import BlobRef
+
+    db = Database(pg_url)
+    db.migrate()
+    with db.session() as s:
+        asset_id = repo.create_asset(s, "cas").id
+
+    def write(n: int):  # type: ignore[no-untyped-def]
+        def blobs(number: int, parent: int | None) -> tuple[BlobRef, BlobRef]:
+            a, b = BlobRef(key=f"{2 * n:064x}", size=1), BlobRef(key=f"{2 * n + 1:064x}", size=1)
+            return a, b
+
+        return blobs
+
+    with db.session() as s:
+        base = repo.commit_version(
+            s, asset_id=asset_id, job_id=None, write_blobs=write(0), stats={}, message=None
+        )
+    outcomes: list[str] = []
+    barrier = threading.Barrier(10)
+
+    def edit(n: int) -> None:
+        barrier.wait()
+        try:
+            with db.session() as s:
+                repo.commit_version(
+                    s,
+                    asset_id=asset_id,
+                    job_id=None,
+                    write_blobs=write(n),
+                    stats={},
+                    message=None,
+                    expected_head=base.id,
+                )
+            outcomes.append("ok")
+        except Conflict:
+            outcomes.append("conflict")
+
+    threads = [threading.Thread(target=edit, args=(n,)) for n in range(1, 11)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(outcomes) == ["conflict"] * 9 + ["ok"]
+    with db.session() as s:
+        assert [v.number for v in repo.versions(s, asset_id)] == [1, 2]
+    db.dispose()
+
+
+def test_unknown_job_is_not_found(dclient: Client) -> None:
+    from schemas import NotFound
+
+    with pytest.raises(NotFound):
+        dclient.status(uuid.uuid4())

@@ -1,0 +1,65 @@
+"""The Celery app: queues, routing and the settings that make jobs safe to lose a worker.
+
+Importing this module does not import the pipeline; tasks live in ``worker.tasks``.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+from kombu import Queue
+
+from worker.config import Settings
+
+QUEUES = ("front", "gpu", "finalize")
+#: The longest a task may run; the broker's visibility timeout must stay above it, or a
+#: slow task's message is redelivered to a second worker while the first still works.
+TASK_TIME_LIMIT_S = 3600
+VISIBILITY_TIMEOUT_S = 2 * TASK_TIME_LIMIT_S
+
+TASK_PLAN = "meshrag.plan"
+TASK_GENERATE = "meshrag.generate_parts"
+TASK_FINALIZE = "meshrag.finalize"
+TASK_ON_ERROR = "meshrag.on_chord_error"
+
+
+def make_app(settings: Settings | None = None) -> Celery:
+    settings = settings or Settings.from_env()
+    broker = settings.broker_url or "memory://"
+    app = Celery(
+        "meshrag", broker=broker, backend=settings.result_backend or None, include=["worker.tasks"]
+    )
+    app.conf.update(
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
+        result_accept_content=["json"],
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_time_limit=TASK_TIME_LIMIT_S,
+        task_soft_time_limit=TASK_TIME_LIMIT_S - 60,
+        broker_transport_options={
+            "visibility_timeout": VISIBILITY_TIMEOUT_S,
+            "queue_order_strategy": "priority",
+            "priority_steps": list(range(10)),
+        },
+        result_backend_transport_options={"visibility_timeout": VISIBILITY_TIMEOUT_S},
+        result_expires=24 * 3600,
+        task_queues=[Queue(q) for q in QUEUES],
+        task_default_queue="front",
+        task_routes={
+            TASK_PLAN: {"queue": "front"},
+            TASK_GENERATE: {"queue": "gpu"},
+            TASK_FINALIZE: {"queue": "finalize"},
+            TASK_ON_ERROR: {"queue": "finalize"},
+        },
+        task_track_started=False,
+        worker_hijack_root_logger=False,
+        broker_connection_retry_on_startup=True,
+        worker_send_task_events=True,
+        task_send_sent_event=True,
+    )
+    return app
+
+
+app = make_app()

@@ -1,0 +1,321 @@
+"""`meshrag` — the command line. Configuration comes from the environment (worker.config)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+from schemas.errors import MeshragError
+from schemas.jobs import JobState, JobStatus, Stage
+from worker.config import Settings
+
+STAGES = [s.value for s in Stage]
+
+
+def _client(settings: Settings) -> Any:
+    from worker.client import Client
+
+    return Client(settings)
+
+
+def _request(args: argparse.Namespace, client: Any) -> Any:
+    from schemas.requests import GenerateRequest
+
+    prompt = client.upload_prompt(args.prompt, sample_points=args.points)
+    return GenerateRequest(
+        prompt=prompt,
+        asset_id=uuid.UUID(args.asset) if args.asset else None,
+        asset_name=None if args.asset else (args.name or Path(args.prompt).stem),
+        segmenter=args.segmenter,
+        generator=args.generator,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        priority=args.priority,
+        idempotency_key=args.idempotency_key,
+        message=args.message,
+    )
+
+
+def _follow(client: Any, job_id: uuid.UUID, show: bool) -> JobStatus:
+    """Wait for the job, one progress bar per stage (on stderr) while it runs."""
+    import time
+
+    bars: dict[str, Any] = {}
+    if show:
+        from tqdm import tqdm
+    last_stage: str | None = None
+    while True:
+        st = client.status(job_id)
+        if show and st.stage and st.stage in STAGES:
+            if st.stage != last_stage:
+                if last_stage is not None and last_stage in bars:
+                    bars[last_stage].n = 100
+                    bars[last_stage].close()
+                bars[st.stage] = tqdm(
+                    total=100,
+                    desc=f"{st.stage:>8}",
+                    unit="%",
+                    bar_format="{desc} |{bar}| {n:3.0f}%",
+                    file=sys.stderr,
+                )
+                last_stage = st.stage
+            bar = bars[st.stage]
+            bar.n = round(100 * st.progress)
+            bar.refresh()
+        if st.state.finished:
+            for bar in bars.values():
+                if not bar.disable:
+                    if st.state is JobState.succeeded:
+                        bar.n = 100
+                    bar.close()
+            return st
+        time.sleep(0.05)
+
+
+def _summary(st: JobStatus, out: Path | None) -> dict[str, Any]:
+    r = st.result
+    assert r is not None
+    return {
+        "job": str(st.job_id),
+        "asset": str(r.asset_id),
+        "version": r.version,
+        "parent": r.parent_version,
+        "parts": r.parts,
+        "faces": r.faces,
+        "vertices": r.vertices,
+        "stage_seconds": {k: round(v, 4) for k, v in r.stage_seconds.items()},
+        "mesh": r.mesh.key,
+        "out": str(out) if out else None,
+    }
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    # generate always runs in-process (embedded), against the configured database and blobs
+    settings = dataclasses.replace(Settings.from_env(), broker_url=None, result_backend=None)
+    client = _client(settings)
+    request = _request(args, client)
+    job_id = client.submit(request)
+    st = _follow(client, job_id, show=not args.quiet)
+    if st.state is not JobState.succeeded:
+        msg = st.error.message if st.error else st.state.value
+        print(f"meshrag: job {job_id} {st.state.value}: {msg}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
+        return 1
+    assert st.result is not None
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        client.export(st.result.asset_id, out, version=st.result.version)
+    summary = _summary(st, out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"asset {summary['asset']} version {summary['version']}: {summary['parts']} parts, "
+            f"{summary['faces']} faces"
+        )
+        if out:
+            print(f"wrote {out.resolve()}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from worker.pipeline.samples import SAMPLES, sample_surface, write_ply
+
+    settings = Settings.from_env()
+    mesh = SAMPLES[args.sample](args.seed)
+    prompt = settings.home / "samples" / f"{args.sample}-{args.seed}.ply"
+    prompt.parent.mkdir(parents=True, exist_ok=True)
+    prompt.write_bytes(write_ply(sample_surface(mesh, args.points, seed=args.seed)))
+    print(f"sample prompt: {prompt}", file=sys.stderr)
+    args.prompt = str(prompt)
+    args.out = args.out or "meshrag-demo.glb"
+    args.name = args.name or f"demo-{args.sample}"
+    return cmd_generate(args)
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    settings = Settings.from_env()
+    if settings.embedded:
+        print(
+            "meshrag: submit needs MESHRAG_BROKER_URL (distributed mode); "
+            "use `meshrag generate` to run in-process",
+            file=sys.stderr,
+        )
+        return 2
+    client = _client(settings)
+    job_id = client.submit(_request(args, client))
+    print(json.dumps({"job": str(job_id)}) if args.json else job_id)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    st = client.wait(args.job, timeout=args.timeout) if args.wait else client.status(args.job)
+    if args.json:
+        print(st.model_dump_json())
+    else:
+        line = f"{st.job_id} {st.state.value}"
+        if st.stage and not st.state.finished:
+            line += f" {st.stage} {100 * st.progress:.0f}%"
+        if st.error:
+            line += f": {st.error.message}"
+        if st.result:
+            line += f" -> asset {st.result.asset_id} version {st.result.version}"
+        print(line)
+    return 0 if st.state is not JobState.failed else 1
+
+
+def cmd_history(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    rows = client.history(args.asset)
+    if args.json:
+        print(json.dumps([r.model_dump(mode="json") for r in rows]))
+        return 0
+    print(f"{'version':>7} {'parent':>6} {'parts':>5} {'faces':>6}  created                    job")
+    for r in rows:
+        parent = "-" if r.parent is None else str(r.parent)
+        print(
+            f"{r.number:>7} {parent:>6} {r.parts:>5} {r.faces:>6}  "
+            f"{r.created_at.isoformat(timespec='seconds'):<25}  {r.job_id}"
+            + (f"  {r.message}" if r.message else "")
+        )
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    out = client.export(args.asset, args.out, version=args.version)
+    print(out.resolve())
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    settings = Settings.from_env()
+    if settings.embedded:
+        print("meshrag: a worker needs MESHRAG_BROKER_URL", file=sys.stderr)
+        return 2
+    from worker.app import QUEUES
+    from worker.tasks import app
+
+    queues = [q.strip() for q in args.queues.split(",") if q.strip()]
+    unknown = sorted(set(queues) - set(QUEUES))
+    if unknown:
+        print(
+            f"meshrag: unknown queue(s) {', '.join(unknown)}; known: {', '.join(QUEUES)}",
+            file=sys.stderr,
+        )
+        return 2
+    argv = [
+        "worker",
+        "-Q",
+        ",".join(queues),
+        "--concurrency",
+        str(args.concurrency),
+        "--pool",
+        args.pool,
+        "--loglevel",
+        args.loglevel,
+        "--without-gossip",
+        "--without-mingle",
+    ]
+    if args.hostname:
+        argv += ["--hostname", args.hostname]
+    app.worker_main(argv)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from schemas import json_schema
+
+    print(json.dumps(json_schema(), indent=2, sort_keys=True))
+    return 0
+
+
+def _job_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--asset", help="add a version to this asset id (default: a new asset)")
+    p.add_argument("--name", help="name of the new asset (default: the file's stem)")
+    p.add_argument("--segmenter", default="convex")
+    p.add_argument("--generator", default="hull")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--points", type=int, default=8192, help="prompt points (meshes are sampled)")
+    p.add_argument("--priority", type=int, default=5, help="0 (most urgent) to 9")
+    p.add_argument("--idempotency-key")
+    p.add_argument("--message", help="version message")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="meshrag", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("generate", help="run a job in-process and write the mesh")
+    p.add_argument("prompt", help="point cloud (PLY/XYZ/TXT/NPY/NPZ) or mesh (OBJ/PLY/STL/OFF/GLB)")
+    p.add_argument("--out", help="write the version here (.glb, .obj or .ply)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _job_options(p)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("demo", help="make a procedural sample and generate it")
+    p.add_argument("--sample", default="chair", choices=["chair", "table", "mug"])
+    p.add_argument("--out", help="default: ./meshrag-demo.glb")
+    p.add_argument("--quiet", action="store_true")
+    _job_options(p)
+    p.set_defaults(func=cmd_demo, prompt=None)
+
+    p = sub.add_parser("submit", help="enqueue a job on the broker; prints the job id at once")
+    p.add_argument("prompt")
+    _job_options(p)
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("status", help="a job's state, stage and progress")
+    p.add_argument("job")
+    p.add_argument("--wait", action="store_true")
+    p.add_argument("--timeout", type=float, default=600.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("history", help="an asset's versions")
+    p.add_argument("asset")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_history)
+
+    p = sub.add_parser("export", help="write a version as GLB, OBJ or PLY")
+    p.add_argument("asset")
+    p.add_argument("--version", type=int, help="default: the head")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("worker", help="run a Celery worker for some queues")
+    p.add_argument("--queues", default="front,gpu,finalize")
+    p.add_argument("--concurrency", type=int, default=1)
+    p.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    p.add_argument("--loglevel", default="info")
+    p.add_argument("--hostname")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of the wire contract")
+    p.set_defaults(func=cmd_schema)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except MeshragError as exc:
+        print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
+        return 2
+    except (TimeoutError, FileNotFoundError, IsADirectoryError) as exc:
+        print(f"meshrag: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,278 @@
+"""What a web backend calls: upload a prompt, submit, status, wait, result, history, export.
+
+Light imports only (pydantic, SQLAlchemy, numpy, trimesh, Celery's client side): no torch,
+no open3d, no scipy. In distributed mode (``MESHRAG_BROKER_URL`` set) ``submit`` sends the
+plan task after the job row commits; in embedded mode a background thread runs the job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from schemas.blobs import BlobRef
+from schemas.errors import ErrorInfo, InvalidPrompt, InvalidRequest, NotFound
+from schemas.jobs import JobResult, JobState, JobStatus
+from schemas.prompts import PointCloudPrompt
+from schemas.requests import GenerateRequest
+from schemas.results import AssetInfo, VersionInfo, VersionManifest
+from storage import repo
+from storage.models import Asset, AssetVersion
+from worker.config import Settings
+from worker.pipeline.plugins import Registry
+from worker.service import Runtime, put_blob
+
+
+def _request_hash(request: GenerateRequest) -> str:
+    payload = request.model_dump(mode="json", exclude={"idempotency_key"})
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+class Client:
+    def __init__(self, settings: Settings | None = None) -> None:
+        self.rt = Runtime(settings or Settings.from_env())
+        self._celery: Any = None
+        # (blob key, format) this client parsed and validated at upload: no need to re-read
+        self._validated: set[tuple[str, str]] = set()
+
+    @property
+    def settings(self) -> Settings:
+        return self.rt.settings
+
+    # -- prompts ---------------------------------------------------------------------------
+
+    def upload_prompt(
+        self, source: str | Path | bytes, *, filename: str | None = None, sample_points: int = 8192
+    ) -> PointCloudPrompt:
+        """Validate a point-cloud or mesh file and store it; returns the prompt to submit."""
+        from worker.pipeline.io import detect_format
+
+        if isinstance(source, bytes):
+            if filename is None:
+                raise InvalidPrompt("a prompt given as bytes needs a filename (for its format)")
+            data, name = source, filename
+        else:
+            path = Path(source)
+            if path.is_dir():
+                raise InvalidPrompt(f"{path} is a directory, not a point-cloud or mesh file")
+            if not path.exists():
+                raise InvalidPrompt(f"{path} does not exist")
+            name = filename or path.name
+            size = path.stat().st_size
+            if size > self.settings.max_prompt_bytes:
+                raise InvalidPrompt(
+                    f"{path} is {size} bytes; the limit is {self.settings.max_prompt_bytes}"
+                )
+            data = path.read_bytes()
+        fmt = detect_format(name)
+        prompt = PointCloudPrompt(
+            blob=BlobRef(key="0" * 64, size=len(data)),
+            format=fmt,  # type: ignore[arg-type]
+            filename=name,
+            sample_points=sample_points,
+        )
+        self._validate_prompt_bytes(data, prompt)
+        ref = put_blob(self.rt, data, "application/octet-stream")
+        self._validated.add((ref.key, fmt))
+        return prompt.model_copy(update={"blob": ref})
+
+    def _validate_prompt_bytes(self, data: bytes, prompt: PointCloudPrompt, seed: int = 0) -> None:
+        from worker.pipeline.io import CloudLimits, read_prompt
+
+        limits = CloudLimits(
+            max_points=self.settings.max_points, max_bytes=self.settings.max_prompt_bytes
+        )
+        read_prompt(
+            data,
+            prompt.format,
+            sample_points=min(prompt.sample_points, 2048),
+            seed=seed,
+            limits=limits,
+        )
+
+    # -- jobs ------------------------------------------------------------------------------
+
+    def validate(self, request: GenerateRequest) -> None:
+        """Everything that can be checked before a job exists; raises with the problem."""
+        from worker.pipeline.generate import GENERATORS
+        from worker.pipeline.segment import SEGMENTERS
+
+        registries: list[tuple[Registry[Any], str, dict[str, Any]]] = [
+            (SEGMENTERS, request.segmenter, request.segmenter_config),
+            (GENERATORS, request.generator, request.generator_config),
+        ]
+        for registry, name, config in registries:
+            registry.get(name).parse_config(config)
+        prompt = request.prompt
+        if (prompt.blob.key, prompt.format) not in self._validated:
+            try:
+                data = self.rt.blobs.get(prompt.blob)
+            except NotFound as exc:
+                raise InvalidPrompt(
+                    f"prompt blob {prompt.blob.key} is not stored; "
+                    "upload it with upload_prompt first"
+                ) from exc
+            self._validate_prompt_bytes(data, prompt, request.seed)
+        if request.asset_id is not None:
+            with self.rt.db.session() as s:
+                repo.get_asset(s, request.asset_id)
+
+    def submit(self, request: GenerateRequest, *, validate: bool = True) -> uuid.UUID:
+        """Create the job (and its asset) in one transaction, then dispatch it.
+
+        The same idempotency key returns the same job without dispatching it again.
+        """
+        if validate:
+            self.validate(request)
+        with self.rt.db.session() as s:
+            asset_id = request.asset_id
+            if asset_id is None:
+                existing = None
+                if request.idempotency_key is not None:
+                    existing = repo.find_job_by_key(s, request.idempotency_key)
+                asset_id = (
+                    existing.asset_id if existing else repo.create_asset(s, request.asset_name).id
+                )
+            job, created = repo.create_job(
+                s,
+                request=request.model_dump(mode="json"),
+                request_hash=_request_hash(request),
+                asset_id=asset_id,
+                idempotency_key=request.idempotency_key,
+                priority=request.priority,
+            )
+            job_id = job.id
+        if created:
+            self._dispatch(job_id, request.priority)
+        return job_id
+
+    def _dispatch(self, job_id: uuid.UUID, priority: int) -> None:
+        if self.settings.embedded:
+            from worker.embedded import EmbeddedExecutor
+
+            EmbeddedExecutor(self.rt).submit(job_id)
+            return
+        from worker.app import TASK_PLAN, make_app
+
+        if self._celery is None:
+            self._celery = make_app(self.settings)
+        # Celery's Redis priority: lower number first, as in the request.
+        self._celery.send_task(TASK_PLAN, args=[str(job_id)], queue="front", priority=priority)
+
+    def status(self, job_id: uuid.UUID | str) -> JobStatus:
+        jid = uuid.UUID(str(job_id))
+        with self.rt.db.session() as s:
+            job = repo.get_job(s, jid)
+            return JobStatus(
+                job_id=job.id,
+                asset_id=job.asset_id,
+                state=JobState(job.status),
+                stage=job.stage,
+                progress=min(max(job.progress or 0.0, 0.0), 1.0),
+                attempts=job.attempts,
+                error=ErrorInfo.model_validate(job.error) if job.error else None,
+                result=JobResult.model_validate(job.result) if job.result else None,
+                stage_seconds=job.stage_seconds or {},
+                task_seconds=job.task_seconds or {},
+                created_at=job.created_at,
+                updated_at=job.updated_at,
+                finished_at=job.finished_at,
+            )
+
+    def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.1) -> JobStatus:
+        """Poll the database until the job finishes; TimeoutError after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.status(job_id)
+            if st.state.finished:
+                return st
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"job {job_id} still {st.state} ({st.stage}) after {timeout}s")
+            time.sleep(poll)
+
+    def result(self, job_id: uuid.UUID | str) -> JobResult:
+        st = self.status(job_id)
+        if st.state is not JobState.succeeded or st.result is None:
+            why = f": {st.error.message}" if st.error else ""
+            raise InvalidRequest(f"job {job_id} has no result; it is {st.state}{why}")
+        return st.result
+
+    # -- assets ----------------------------------------------------------------------------
+
+    def asset(self, asset_id: uuid.UUID | str) -> AssetInfo:
+        aid = uuid.UUID(str(asset_id))
+        with self.rt.db.session() as s:
+            a: Asset = repo.get_asset(s, aid)
+            head = s.get(AssetVersion, a.head_version_id) if a.head_version_id else None
+            return AssetInfo(
+                asset_id=a.id,
+                name=a.name,
+                head=head.number if head else None,
+                created_at=a.created_at,
+            )
+
+    def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
+        aid = uuid.UUID(str(asset_id))
+        with self.rt.db.session() as s:
+            rows = repo.versions(s, aid)
+            numbers = {v.id: v.number for v in rows}
+            return [
+                VersionInfo(
+                    asset_id=v.asset_id,
+                    version_id=v.id,
+                    number=v.number,
+                    parent=numbers.get(v.parent_id) if v.parent_id else None,
+                    job_id=v.job_id,
+                    created_at=v.created_at,
+                    message=v.message,
+                    parts=int(v.stats.get("parts", 0)),
+                    faces=int(v.stats.get("faces", 0)),
+                    mesh=repo.blob_ref(s, v.mesh_key),
+                    manifest=repo.blob_ref(s, v.manifest_key),
+                )
+                for v in rows
+            ]
+
+    def manifest(self, asset_id: uuid.UUID | str, version: int | None = None) -> VersionManifest:
+        with self.rt.db.session() as s:
+            v = repo.get_version(s, uuid.UUID(str(asset_id)), version)
+            key = v.manifest_key
+        return VersionManifest.model_validate_json(self.rt.blobs.get(key))
+
+    def export(
+        self,
+        asset_id: uuid.UUID | str,
+        out: str | Path,
+        version: int | None = None,
+        fmt: str | None = None,
+    ) -> Path:
+        """Write a version (head by default) as GLB, OBJ or PLY, chosen by ``out``'s suffix."""
+        out = Path(out)
+        fmt = (fmt or out.suffix.lstrip(".") or "glb").lower()
+        with self.rt.db.session() as s:
+            v = repo.get_version(s, uuid.UUID(str(asset_id)), version)
+            mesh_key = v.mesh_key
+        glb = self.rt.blobs.get(mesh_key)
+        data = glb if fmt == "glb" else _convert_glb(glb, fmt)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".part")
+        tmp.write_bytes(data)
+        tmp.replace(out)
+        return out
+
+
+def _convert_glb(glb: bytes, fmt: str) -> bytes:
+    import io
+
+    import trimesh
+
+    if fmt not in ("obj", "ply"):
+        raise InvalidRequest(f"cannot export as {fmt!r}; use glb, obj or ply")
+    scene: Any = trimesh.load(io.BytesIO(glb), file_type="glb")
+    mesh = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
+    data = mesh.export(file_type=fmt)
+    return data if isinstance(data, bytes) else str(data).encode()

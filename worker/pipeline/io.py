@@ -1,0 +1,745 @@
+"""Reading and validating point-cloud prompts from bytes.
+
+The service stores prompts as blobs, so everything here works on ``bytes`` and never on
+paths. Clouds arrive as PLY, XYZ/TXT, NPY or NPZ; meshes (OBJ, STL, OFF, GLB, GLTF, and
+PLY files with faces) are sampled to a cloud on their surface.
+
+This module is imported by the light web client to validate prompts at submit time, so
+it depends on numpy and trimesh only (no scipy, no open3d). trimesh is imported only when
+a mesh is read: importing it pulls in scipy wherever scipy happens to be installed.
+
+Every problem with the input is reported as :class:`schemas.errors.InvalidPrompt` with a
+message that names it; no parser exception escapes for bad input.
+
+Shapes: ``points`` (n,3) float64, ``normals`` (n,3) float64 unit vectors or None.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import struct
+import zipfile
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from schemas.errors import InvalidPrompt
+from schemas.prompts import PROMPT_FORMATS
+from worker.pipeline.types import FloatArray, IntArray, PointCloud
+
+if TYPE_CHECKING:
+    import trimesh
+
+__all__ = [
+    "CloudLimits",
+    "detect_format",
+    "read_prompt",
+    "validate_cloud",
+]
+
+_SUPPORTED = ", ".join(PROMPT_FORMATS)
+#: Normals shorter than this are "zero length".
+_ZERO_NORMAL = 1e-12
+
+
+@dataclass(frozen=True)
+class CloudLimits:
+    """Bounds a prompt must respect: point count and raw size in bytes."""
+
+    min_points: int = 64
+    max_points: int = 2_000_000
+    max_bytes: int = 512 * 2**20
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def detect_format(filename: str) -> str:
+    """Return the prompt format (``"ply"``, ``"obj"``, …) from ``filename``'s extension.
+
+    Raises InvalidPrompt for a name without an extension or with an unsupported one.
+    """
+    base = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    if "." not in base.strip("."):
+        raise InvalidPrompt(
+            f"cannot tell the format of {filename!r}: it has no extension "
+            f"(supported formats: {_SUPPORTED})"
+        )
+    ext = base.rsplit(".", 1)[-1].lower()
+    if ext not in PROMPT_FORMATS:
+        raise InvalidPrompt(
+            f"unsupported prompt format {ext!r} for {filename!r} (supported formats: {_SUPPORTED})"
+        )
+    return ext
+
+
+def read_prompt(
+    data: bytes,
+    fmt: str,
+    *,
+    sample_points: int = 8192,
+    seed: int = 0,
+    limits: CloudLimits = CloudLimits(),
+) -> PointCloud:
+    """Parse a prompt blob into a validated :class:`PointCloud`.
+
+    data : the file's bytes. fmt : one of ``schemas.prompts.PROMPT_FORMATS`` (a leading dot
+    and upper case are accepted). sample_points : points sampled on a mesh prompt's surface
+    (seeded by ``seed``, so the same bytes and seed give the same points). A cloud prompt is
+    returned with all its points, not subsampled.
+
+    Returns points (n,3) float64 C-contiguous and normals (n,3) unit float64 or None.
+    Raises InvalidPrompt for anything wrong with the input.
+    """
+    fmt = fmt.strip().lstrip(".").lower()
+    if fmt not in PROMPT_FORMATS:
+        raise InvalidPrompt(f"unsupported prompt format {fmt!r} (supported formats: {_SUPPORTED})")
+    if len(data) == 0:
+        raise InvalidPrompt(f"empty file: the {fmt} prompt has 0 bytes")
+    if len(data) > limits.max_bytes:
+        raise InvalidPrompt(
+            f"prompt is too large: {len(data)} bytes; the limit is {limits.max_bytes} bytes"
+        )
+    if fmt == "ply":
+        cloud = _read_ply(data, sample_points=sample_points, seed=seed, limits=limits)
+    elif fmt in ("xyz", "txt"):
+        cloud = _read_xyz(data, fmt, limits)
+    elif fmt in ("npy", "npz"):
+        cloud = _read_numpy(data, fmt)
+    else:
+        cloud = _read_mesh(data, fmt, sample_points, seed, limits)
+    return validate_cloud(cloud, limits)
+
+
+def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
+    """Check ``cloud`` against ``limits`` and return a clean copy.
+
+    Rejects NaN/inf in points or normals, too few or too many points, a degenerate
+    (zero-size) bounding box and zero-length normals. Normals are rescaled to unit length.
+    Returns points (n,3) float64 C-contiguous, normals (n,3) float64 C-contiguous or None.
+    """
+    points = np.ascontiguousarray(cloud.points, dtype=np.float64)
+    n = int(points.shape[0])
+
+    bad = int(np.count_nonzero(~np.isfinite(points)))
+    if bad:
+        raise InvalidPrompt(f"prompt has {bad} NaN/inf coordinates")
+    if n < max(limits.min_points, 1):
+        raise InvalidPrompt(
+            f"prompt has {n} points; at least {max(limits.min_points, 1)} are needed"
+        )
+    if n > limits.max_points:
+        raise InvalidPrompt(f"prompt has {n} points; at most {limits.max_points} are accepted")
+
+    extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
+    scale = max(1.0, float(np.max(np.abs(points))))
+    if extent <= 1e-12 * scale:
+        raise InvalidPrompt(f"degenerate prompt: all {n} points coincide (zero-size bounding box)")
+
+    normals: FloatArray | None = None
+    if cloud.normals is not None:
+        normals = np.ascontiguousarray(cloud.normals, dtype=np.float64)
+        bad = int(np.count_nonzero(~np.isfinite(normals)))
+        if bad:
+            raise InvalidPrompt(f"prompt has {bad} NaN/inf normal components")
+        length = np.linalg.norm(normals, axis=1)
+        zero = int(np.count_nonzero(length < _ZERO_NORMAL))
+        if zero:
+            raise InvalidPrompt(f"prompt has {zero} zero-length normals")
+        normals = np.ascontiguousarray(normals / length[:, None])
+    return PointCloud(points, normals)
+
+
+# --------------------------------------------------------------------------- PLY
+
+_PLY_TYPES: dict[str, str] = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
+_PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
+
+
+@dataclass(frozen=True)
+class _PlyProperty:
+    name: str
+    dtype: str  # numpy type code without byte order, e.g. "f4"
+    count_dtype: str | None = None  # set for list properties: the type of the length
+
+
+@dataclass
+class _PlyElement:
+    name: str
+    count: int
+    properties: list[_PlyProperty]
+
+    @property
+    def has_lists(self) -> bool:
+        return any(p.count_dtype is not None for p in self.properties)
+
+
+def _ply_type(name: str, line: str) -> str:
+    try:
+        return _PLY_TYPES[name]
+    except KeyError:
+        raise InvalidPrompt(f"PLY header has unknown property type {name!r} in {line!r}") from None
+
+
+def _parse_ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
+    """Return (byte-order prefix or "" for ascii, elements, offset of the body)."""
+    if data.split(b"\n", 1)[0].strip() != b"ply":
+        raise InvalidPrompt("not a PLY file: it does not start with 'ply'")
+    end = data.find(b"end_header")
+    if end < 0:
+        raise InvalidPrompt("invalid PLY header: no 'end_header' line")
+    newline = data.find(b"\n", end)
+    body = len(data) if newline < 0 else newline + 1
+    lines = data[:end].decode("latin-1").splitlines()[1:]
+
+    fmt: str | None = None
+    elements: list[_PlyElement] = []
+    for raw in lines:
+        line = raw.strip()
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        key = words[0]
+        if key == "format":
+            if len(words) < 2 or words[1] not in _PLY_FORMATS:
+                raise InvalidPrompt(f"invalid PLY header: unknown format line {line!r}")
+            fmt = _PLY_FORMATS[words[1]]
+        elif key == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise InvalidPrompt(f"invalid PLY header: bad element line {line!r}")
+            elements.append(_PlyElement(words[1], int(words[2]), []))
+        elif key == "property":
+            if not elements:
+                raise InvalidPrompt(f"invalid PLY header: property before any element {line!r}")
+            if len(words) == 5 and words[1] == "list":
+                prop = _PlyProperty(words[4], _ply_type(words[3], line), _ply_type(words[2], line))
+            elif len(words) == 3:
+                prop = _PlyProperty(words[2], _ply_type(words[1], line))
+            else:
+                raise InvalidPrompt(f"invalid PLY header: bad property line {line!r}")
+            if any(p.name == prop.name for p in elements[-1].properties):
+                raise InvalidPrompt(f"invalid PLY header: duplicate property {prop.name!r}")
+            elements[-1].properties.append(prop)
+        else:
+            raise InvalidPrompt(f"invalid PLY header: unexpected line {line!r}")
+    if fmt is None:
+        raise InvalidPrompt("invalid PLY header: no 'format' line")
+    return fmt, elements, body
+
+
+_STRUCT = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "f4": "f", "f8": "d"}
+#: Names under which a face element keeps its vertex indices.
+_FACE_LISTS = ("vertex_indices", "vertex_index")
+_WANTED = ("x", "y", "z", "nx", "ny", "nz")
+
+#: Polygons grouped by size: a list of (f_k, k) int64 index arrays.
+Polygons = list[IntArray]
+
+
+def _face_list_name(element: _PlyElement) -> str:
+    lists = [p.name for p in element.properties if p.count_dtype is not None]
+    named = [name for name in lists if name in _FACE_LISTS]
+    if named:
+        return named[0]
+    if len(lists) == 1:
+        return lists[0]
+    raise InvalidPrompt(
+        f"PLY face element has no vertex index list (expected one of {', '.join(_FACE_LISTS)})"
+    )
+
+
+def _read_ply(data: bytes, *, sample_points: int, seed: int, limits: CloudLimits) -> PointCloud:
+    fmt, elements, body = _parse_ply_header(data)
+    vertex = next((e for e in elements if e.name == "vertex"), None)
+    if vertex is None:
+        raise InvalidPrompt("PLY has no 'vertex' element")
+    names = [p.name for p in vertex.properties]
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        raise InvalidPrompt(f"PLY vertex element lacks properties {', '.join(missing)}")
+    face = next((e for e in elements if e.name == "face" and e.count > 0), None)
+    if face is None and vertex.count > limits.max_points:
+        raise InvalidPrompt(
+            f"prompt has {vertex.count} points; at most {limits.max_points} are accepted"
+        )
+    if face is not None:
+        _check_sample_points(sample_points, limits)
+
+    if fmt == "":
+        columns, polygons = _read_ply_ascii(data[body:], elements, vertex, face)
+    else:
+        columns, polygons = _read_ply_binary(data, body, fmt, elements, vertex, face)
+
+    points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1)
+    if face is not None:
+        triangles = _triangulate(polygons, len(points))
+        return _sample_mesh(_make_trimesh(points, triangles), sample_points, seed, "ply")
+    normals = None
+    if all(c in columns for c in ("nx", "ny", "nz")):
+        normals = np.stack([columns["nx"], columns["ny"], columns["nz"]], axis=1)
+    return PointCloud(points, normals)
+
+
+def _triangulate(polygons: Polygons, n_vertices: int) -> IntArray:
+    """Fan-triangulate polygons grouped by size; returns (t,3) int64. Checks the indices."""
+    triangles = []
+    for group in polygons:
+        if group.size == 0:
+            continue
+        low, high = int(group.min()), int(group.max())
+        if low < 0 or high >= n_vertices:
+            bad = low if low < 0 else high
+            raise InvalidPrompt(
+                f"PLY face refers to vertex {bad}, but there are {n_vertices} vertices"
+            )
+        for j in range(1, group.shape[1] - 1):
+            triangles.append(group[:, [0, j, j + 1]])
+    if not triangles:
+        raise InvalidPrompt("PLY mesh has no faces with 3 or more vertices")
+    return np.ascontiguousarray(np.concatenate(triangles), dtype=np.int64)
+
+
+def _group_polygons(polygons: list[list[int]]) -> Polygons:
+    by_size: dict[int, list[list[int]]] = {}
+    for polygon in polygons:
+        by_size.setdefault(len(polygon), []).append(polygon)
+    return [
+        np.array(group, dtype=np.int64).reshape(len(group), size)
+        for size, group in sorted(by_size.items())
+    ]
+
+
+def _truncated(element: _PlyElement, found: int) -> InvalidPrompt:
+    what = {"vertex": "vertices", "face": "faces"}.get(element.name, f"'{element.name}' entries")
+    return InvalidPrompt(f"truncated PLY: header declares {element.count} {what}, found {found}")
+
+
+def _malformed(element: _PlyElement, index: int, row: str) -> InvalidPrompt:
+    return InvalidPrompt(
+        f"PLY {element.name} {index} is malformed: {row.strip()[:80]!r} does not match the "
+        f"header's properties ({', '.join(p.name for p in element.properties)})"
+    )
+
+
+# -- ascii
+
+
+def _read_ply_ascii(
+    body: bytes, elements: list[_PlyElement], vertex: _PlyElement, face: _PlyElement | None
+) -> tuple[dict[str, FloatArray], Polygons]:
+    """Vertex columns and face polygons of an ascii PLY body (one entry per line)."""
+    try:
+        text = body.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise InvalidPrompt(f"ascii PLY body is not text: {exc}") from None
+    lines = [line for line in text.splitlines() if line.strip()]
+    cursor = 0
+    columns: dict[str, FloatArray] = {}
+    polygons: Polygons = []
+    for element in elements:
+        rows = lines[cursor : cursor + element.count]
+        cursor += element.count
+        if len(rows) < element.count:
+            raise _truncated(element, len(rows))
+        at_end = cursor >= len(lines)  # a short last row here means the file was cut
+        if element is vertex:
+            columns = _ascii_vertex_columns(rows, element, at_end)
+        elif element is face:
+            polygons = _ascii_polygons(rows, element, at_end)
+    return columns, polygons
+
+
+def _ascii_vertex_columns(
+    rows: list[str], element: _PlyElement, at_end: bool
+) -> dict[str, FloatArray]:
+    props = element.properties
+    if not element.has_lists:
+        try:
+            flat = np.array(" ".join(rows).split(), dtype=np.float64)
+        except ValueError:
+            flat = None
+        if flat is not None and flat.size == len(props) * len(rows):
+            table = flat.reshape(len(rows), len(props))
+            return {p.name: table[:, i] for i, p in enumerate(props) if p.name in _WANTED}
+    table, _ = _ascii_walk(rows, element, None, at_end)  # finds the bad row, or handles lists
+    scalars = [p.name for p in props if p.count_dtype is None]
+    return {name: table[:, i] for i, name in enumerate(scalars) if name in _WANTED}
+
+
+def _ascii_polygons(rows: list[str], element: _PlyElement, at_end: bool) -> Polygons:
+    keep = _face_list_name(element)
+    if len(element.properties) == 1:
+        try:
+            flat = np.array(" ".join(rows).split(), dtype=np.int64)
+        except ValueError:
+            flat = None
+        if flat is not None and flat.size:
+            size = int(flat[0])
+            if size >= 0 and flat.size == len(rows) * (size + 1):
+                table = flat.reshape(len(rows), size + 1)
+                if (table[:, 0] == size).all():
+                    return [np.ascontiguousarray(table[:, 1:])]
+    _, kept = _ascii_walk(rows, element, keep, at_end)
+    return _group_polygons(kept)
+
+
+def _ascii_walk(
+    rows: list[str], element: _PlyElement, keep: str | None, at_end: bool
+) -> tuple[FloatArray, list[list[int]]]:
+    """Parse rows token by token: scalars (n, s) float64 and the ``keep`` list per row.
+
+    at_end : the last row is the file's last line, so too few values there is a truncation.
+    """
+    values: list[list[float]] = []
+    kept: list[list[int]] = []
+    for index, row in enumerate(rows):
+        tokens = row.split()
+        scalars: list[float] = []
+        pos = 0
+        try:
+            for prop in element.properties:
+                if prop.count_dtype is None:
+                    scalars.append(float(tokens[pos]))
+                    pos += 1
+                    continue
+                length = int(tokens[pos])
+                items = tokens[pos + 1 : pos + 1 + length]
+                if length < 0 or len(items) < length:
+                    raise IndexError(prop.name)
+                if prop.name == keep:
+                    kept.append([int(t) for t in items])
+                pos += 1 + length
+        except IndexError:
+            if at_end and index == len(rows) - 1:
+                raise _truncated(element, index) from None
+            raise _malformed(element, index, row) from None
+        except ValueError:
+            raise _malformed(element, index, row) from None
+        if pos != len(tokens):
+            raise _malformed(element, index, row)
+        values.append(scalars)
+    width = sum(p.count_dtype is None for p in element.properties)
+    return np.array(values, dtype=np.float64).reshape(len(rows), width), kept
+
+
+# -- binary
+
+
+def _read_ply_binary(
+    data: bytes,
+    offset: int,
+    order: str,
+    elements: list[_PlyElement],
+    vertex: _PlyElement,
+    face: _PlyElement | None,
+) -> tuple[dict[str, FloatArray], Polygons]:
+    """Vertex columns and face polygons of a binary PLY; every element must fit the bytes."""
+    columns: dict[str, FloatArray] = {}
+    polygons: Polygons = []
+    for element in elements:
+        if element is vertex and not element.has_lists:
+            dtype = np.dtype([(p.name, order + p.dtype) for p in element.properties])
+            available = (len(data) - offset) // dtype.itemsize
+            if available < element.count:
+                raise _truncated(element, available)
+            table = np.frombuffer(data, dtype=dtype, count=element.count, offset=offset)
+            columns = {
+                name: table[name].astype(np.float64)
+                for name in dtype.names or ()
+                if name in _WANTED
+            }
+            offset += dtype.itemsize * element.count
+        elif element is vertex:
+            offset, scalars, _ = _binary_walk(data, offset, order, element, None)
+            columns = {name: col for name, col in scalars.items() if name in _WANTED}
+        elif element is face:
+            offset, polygons = _binary_polygons(data, offset, order, element)
+        else:
+            offset = _skip_binary_element(data, offset, order, element)
+    return columns, polygons
+
+
+def _skip_binary_element(data: bytes, offset: int, order: str, element: _PlyElement) -> int:
+    """Return the offset after ``element``; raise if the data ends inside it."""
+    if not element.has_lists:
+        size = sum(np.dtype(p.dtype).itemsize for p in element.properties)
+        available = (len(data) - offset) // size if size else element.count
+        if available < element.count:
+            raise _truncated(element, available)
+        return offset + size * element.count
+    if len(element.properties) == 1:
+        return _binary_polygons(data, offset, order, element)[0]
+    return _binary_walk(data, offset, order, element, None)[0]
+
+
+def _binary_polygons(
+    data: bytes, offset: int, order: str, element: _PlyElement
+) -> tuple[int, Polygons]:
+    """Read the index list of a face-like element: (end offset, polygons by size).
+
+    Fast path: a single list property whose entries all have the same length (triangles or
+    quads), read as one structured array. Anything else is walked entry by entry.
+    """
+    keep = _face_list_name(element)
+    if len(element.properties) == 1 and element.count > 0:
+        prop = element.properties[0]
+        assert prop.count_dtype is not None
+        count_code = np.dtype(order + prop.count_dtype)
+        if offset + count_code.itemsize > len(data):
+            raise _truncated(element, 0)
+        size = int(np.frombuffer(data, count_code, 1, offset)[0])
+        if size >= 0:
+            entry = np.dtype([("n", count_code), ("v", order + prop.dtype, (size,))])
+            fit = min(element.count, (len(data) - offset) // entry.itemsize)
+            table = np.frombuffer(data, dtype=entry, count=fit, offset=offset)
+            if (table["n"] == size).all():
+                if fit < element.count:
+                    raise _truncated(element, fit)
+                indices = table["v"].astype(np.int64).reshape(element.count, size)
+                return offset + entry.itemsize * element.count, [indices]
+    offset, _, kept = _binary_walk(data, offset, order, element, keep)
+    return offset, _group_polygons(kept)
+
+
+def _binary_walk(
+    data: bytes, offset: int, order: str, element: _PlyElement, keep: str | None
+) -> tuple[int, dict[str, FloatArray], list[list[int]]]:
+    """Walk an element entry by entry: (end offset, scalar columns, the ``keep`` lists)."""
+    scalar_names = [p.name for p in element.properties if p.count_dtype is None]
+    rows: list[tuple[float, ...]] = []
+    kept: list[list[int]] = []
+    end = len(data)
+    for index in range(element.count):
+        row: list[float] = []
+        for prop in element.properties:
+            item = struct.Struct(order + _STRUCT[prop.dtype])
+            if prop.count_dtype is None:
+                if offset + item.size > end:
+                    raise _truncated(element, index)
+                row.append(item.unpack_from(data, offset)[0])
+                offset += item.size
+                continue
+            counter = struct.Struct(order + _STRUCT[prop.count_dtype])
+            if offset + counter.size > end:
+                raise _truncated(element, index)
+            length = int(counter.unpack_from(data, offset)[0])
+            offset += counter.size
+            if length < 0 or offset + length * item.size > end:
+                raise _truncated(element, index)
+            if prop.name == keep:
+                items = struct.unpack_from(f"{order}{length}{_STRUCT[prop.dtype]}", data, offset)
+                kept.append([int(v) for v in items])
+            offset += length * item.size
+        rows.append(tuple(row))
+    table = np.array(rows, dtype=np.float64).reshape(element.count, len(scalar_names))
+    return offset, {name: table[:, i] for i, name in enumerate(scalar_names)}, kept
+
+
+# --------------------------------------------------------------------------- XYZ / TXT
+
+_SEPARATORS = re.compile(r"[,\s]+")
+
+
+def _read_xyz(data: bytes, fmt: str, limits: CloudLimits) -> PointCloud:
+    """Rows of ``x y z`` or ``x y z nx ny nz``, separated by whitespace or commas."""
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InvalidPrompt(f"{fmt} prompt is not UTF-8 text: {exc}") from None
+    width = 0
+    tokens: list[str] = []
+    line_numbers: list[int] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        row = _SEPARATORS.split(line.strip(","))
+        if width == 0:
+            if len(row) not in (3, 6):
+                raise InvalidPrompt(
+                    f"{fmt} line {number}: expected 3 values (x y z) or 6 (x y z nx ny nz), "
+                    f"got {len(row)}"
+                )
+            width = len(row)
+        elif len(row) != width:
+            raise InvalidPrompt(
+                f"ragged {fmt} rows: line {number} has {len(row)} values, "
+                f"earlier lines have {width}"
+            )
+        tokens.extend(row)
+        line_numbers.append(number)
+        if len(line_numbers) > limits.max_points:
+            raise InvalidPrompt(
+                f"prompt has more than {limits.max_points} points; "
+                f"at most {limits.max_points} are accepted"
+            )
+    if width == 0:
+        raise InvalidPrompt(f"{fmt} prompt has no data rows")
+    try:
+        flat = np.array(tokens, dtype=np.float64)
+    except ValueError:
+        for row_index, number in enumerate(line_numbers):
+            for token in tokens[row_index * width : (row_index + 1) * width]:
+                try:
+                    float(token)
+                except ValueError:
+                    raise InvalidPrompt(f"{fmt} line {number}: {token!r} is not a number") from None
+        raise  # pragma: no cover - np.array and float() agree on what parses
+    table = flat.reshape(-1, width)
+    normals = table[:, 3:6] if width == 6 else None
+    return PointCloud(table[:, :3], normals)
+
+
+# --------------------------------------------------------------------------- NPY / NPZ
+
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def _read_numpy(data: bytes, fmt: str) -> PointCloud:
+    if data.startswith(_ZIP_MAGIC):
+        return _read_npz(data)
+    if not data.startswith(_NPY_MAGIC):
+        if data[:1] == b"\x80":
+            raise InvalidPrompt(f"{fmt} prompt holds pickled data, which is not accepted")
+        raise InvalidPrompt(f"not a valid {fmt} file: it has neither the .npy nor the .npz header")
+    try:
+        array = np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+            raise InvalidPrompt(
+                f"{fmt} prompt holds pickled Python objects, which are not accepted"
+            ) from None
+        raise InvalidPrompt(f"could not read {fmt} array: {exc}") from None
+    except (OSError, EOFError) as exc:
+        raise InvalidPrompt(f"could not read {fmt} array: {exc}") from None
+    return _cloud_from_array(np.asarray(array), "npy array")
+
+
+def _read_npz(data: bytes) -> PointCloud:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            keys = list(archive.keys())
+            if "points" in keys:
+                points = _numeric(archive["points"], "npz 'points'")
+                if points.ndim != 2 or points.shape[1] != 3:
+                    raise InvalidPrompt(f"npz 'points' must be (n,3), got {points.shape}")
+                normals = None
+                if "normals" in keys:
+                    normals = _numeric(archive["normals"], "npz 'normals'")
+                    if normals.shape != points.shape:
+                        raise InvalidPrompt(
+                            f"npz 'normals' must match 'points' {points.shape}, got {normals.shape}"
+                        )
+                return PointCloud(points.astype(np.float64), _as_float(normals))
+            if len(keys) == 1:
+                return _cloud_from_array(archive[keys[0]], f"npz array {keys[0]!r}")
+            raise InvalidPrompt(
+                f"npz prompt needs a 'points' array (and optionally 'normals'), got keys {keys}"
+            )
+    except ValueError as exc:
+        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+            raise InvalidPrompt(
+                "npz prompt holds pickled Python objects, which are not accepted"
+            ) from None
+        raise InvalidPrompt(f"could not read npz archive: {exc}") from None
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise InvalidPrompt(f"could not read npz archive: {exc}") from None
+
+
+def _numeric(array: Any, what: str) -> np.ndarray:
+    array = np.asarray(array)
+    if array.dtype.kind not in "fiu":
+        raise InvalidPrompt(f"{what} must hold real numbers, got dtype {array.dtype}")
+    return array
+
+
+def _as_float(array: np.ndarray | None) -> FloatArray | None:
+    return None if array is None else array.astype(np.float64)
+
+
+def _cloud_from_array(array: Any, what: str) -> PointCloud:
+    array = _numeric(array, what)
+    if array.ndim != 2 or array.shape[1] not in (3, 6):
+        raise InvalidPrompt(f"{what} must be (n,3) or (n,6), got shape {array.shape}")
+    table = array.astype(np.float64)
+    return PointCloud(table[:, :3], table[:, 3:6] if table.shape[1] == 6 else None)
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def _check_sample_points(sample_points: int, limits: CloudLimits) -> None:
+    if not limits.min_points <= sample_points <= limits.max_points:
+        raise InvalidPrompt(
+            f"sample_points={sample_points} is out of range: it must be between "
+            f"{limits.min_points} and {limits.max_points}"
+        )
+
+
+def _read_mesh(
+    data: bytes, fmt: str, sample_points: int, seed: int, limits: CloudLimits
+) -> PointCloud:
+    """Load a mesh with trimesh and sample ``sample_points`` points on its surface."""
+    _check_sample_points(sample_points, limits)
+    return _sample_mesh(_load_trimesh(data, fmt), sample_points, seed, fmt)
+
+
+def _make_trimesh(vertices: FloatArray, triangles: IntArray) -> trimesh.Trimesh:
+    """A trimesh from vertices (v,3) and triangles (t,3), kept as given (no processing)."""
+    import trimesh
+
+    return trimesh.Trimesh(vertices=vertices, faces=triangles, process=False, validate=False)
+
+
+def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
+    """Load a mesh from bytes with trimesh, flattening scenes; requires > 0 faces."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh")
+    except Exception as exc:  # trimesh raises many kinds for bad bytes
+        raise InvalidPrompt(f"could not read {fmt} mesh: {exc or type(exc).__name__}") from None
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise InvalidPrompt(f"could not read {fmt} mesh: got {type(loaded).__name__}, not a mesh")
+    if len(loaded.faces) == 0:
+        raise InvalidPrompt(f"could not read {fmt} mesh: it has no faces")
+    return loaded
+
+
+def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> PointCloud:
+    """Area-weighted, seeded surface sample: points (count,3), face normals (count,3)."""
+    import trimesh
+
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    if not np.isfinite(vertices).all():
+        raise InvalidPrompt(f"{fmt} mesh has NaN/inf vertex coordinates")
+    area = float(mesh.area)
+    if not area > 0.0:
+        raise InvalidPrompt(f"degenerate {fmt} mesh: its surface area is zero")
+    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    # normals from the sampled triangles themselves: a face is only sampled if its area is
+    # positive, so its cross product is nonzero (trimesh zeroes normals of tiny faces)
+    corners = vertices[np.asarray(mesh.faces, dtype=np.int64)[face_index]]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    return PointCloud(np.asarray(points, dtype=np.float64), normals)

@@ -1,0 +1,107 @@
+"""Explicit plugin registries for segmenters and generators.
+
+A registry maps a name to a :class:`PluginSpec`: a pydantic config class, what the plugin
+needs, and the dotted path of its implementation. Specs are light (no heavy imports), so the
+client can reject an unknown name or a bad config at submit time; the implementation module is
+imported only when a worker builds the plugin. Outside packages add plugins through the
+entry-point groups ``meshrag.segmenters`` and ``meshrag.generators``, each entry point naming a
+``PluginSpec``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from schemas.errors import InvalidRequest, UnknownPlugin
+
+PluginT = TypeVar("PluginT")
+
+
+class PluginNeeds(BaseModel):
+    """What a plugin declares about itself."""
+
+    device: Literal["cpu", "gpu"] = "cpu"
+    normals: bool = False
+    points: int | None = None
+    normalization: str = "none"
+    batch_size: int = 1
+
+
+@dataclass(frozen=True)
+class PluginSpec(Generic[PluginT]):
+    name: str
+    config: type[BaseModel]
+    needs: PluginNeeds
+    target: str  # "module:callable" building the plugin from its config
+    summary: str = ""
+
+    def parse_config(self, raw: dict[str, Any] | BaseModel | None) -> BaseModel:
+        if isinstance(raw, self.config):
+            return raw
+        try:
+            return self.config.model_validate(raw or {})
+        except ValidationError as exc:
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}"
+                for e in exc.errors()
+            )
+            raise InvalidRequest(f"bad config for {self.name!r}: {problems}") from exc
+
+    def build(self, raw: dict[str, Any] | BaseModel | None = None) -> PluginT:
+        config = self.parse_config(raw)
+        module_name, _, attr = self.target.partition(":")
+        factory = getattr(importlib.import_module(module_name), attr)
+        plugin: PluginT = factory(config)
+        return plugin
+
+
+class Registry(Generic[PluginT]):
+    """Name -> spec, filled explicitly at start-up; entry points are read on first lookup."""
+
+    def __init__(self, kind: str, group: str) -> None:
+        self.kind = kind
+        self.group = group
+        self._specs: dict[str, PluginSpec[PluginT]] = {}
+        self._entry_points_loaded = False
+
+    def register(self, spec: PluginSpec[PluginT]) -> PluginSpec[PluginT]:
+        if spec.name in self._specs:
+            raise ValueError(f"{self.kind} {spec.name!r} is already registered")
+        self._specs[spec.name] = spec
+        return spec
+
+    def _load_entry_points(self) -> None:
+        if self._entry_points_loaded:
+            return
+        self._entry_points_loaded = True
+        for ep in entry_points(group=self.group):
+            spec = ep.load()
+            if not isinstance(spec, PluginSpec):
+                raise TypeError(
+                    f"entry point {ep.name!r} in {self.group} must name a PluginSpec, "
+                    f"got {type(spec).__name__}"
+                )
+            if spec.name not in self._specs:
+                self._specs[spec.name] = spec
+
+    def get(self, name: str) -> PluginSpec[PluginT]:
+        self._load_entry_points()
+        try:
+            return self._specs[name]
+        except KeyError:
+            known = ", ".join(sorted(self._specs)) or "none"
+            raise UnknownPlugin(f"unknown {self.kind} {name!r}; known: {known}") from None
+
+    def names(self) -> list[str]:
+        self._load_entry_points()
+        return sorted(self._specs)
+
+    def __iter__(self) -> Iterator[PluginSpec[PluginT]]:
+        self._load_entry_points()
+        return iter(list(self._specs.values()))

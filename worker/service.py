@@ -1,0 +1,467 @@
+"""The job's stages with persistence around them: plan, generate a batch, finalize.
+
+Celery tasks (``worker.tasks``) and the embedded executor (``worker.embedded``) both call
+these functions, so the two modes share one code path. Each function takes a job id, reads
+what it needs from the database and blob store, calls the pure pipeline, and writes back.
+Status lives in the database; Celery results only carry small dicts of refs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from schemas.blobs import BlobRef
+from schemas.errors import ErrorCode, ErrorInfo, GenerationFailed, InvalidPrompt, MeshragError
+from schemas.jobs import JobResult, JobState, Stage
+from schemas.requests import GenerateRequest
+from schemas.results import PartManifest, VersionManifest
+from storage import repo
+from storage.blobs import BlobStore, blob_store_from_url
+from storage.db import Database
+from worker.config import Settings
+from worker.pipeline.types import IntArray, PointCloud
+
+log = logging.getLogger("meshrag.service")
+
+ProgressFn = Callable[[str, float], None]
+
+#: A version is still made when the failed parts hold at most this share of the points.
+MAX_FAILED_POINT_SHARE = 0.10
+
+
+@dataclass
+class Runtime:
+    """Settings plus the database and blob store they name, opened lazily once."""
+
+    settings: Settings
+
+    @cached_property
+    def db(self) -> Database:
+        db = Database(self.settings.database_url)
+        db.migrate()
+        return db
+
+    @cached_property
+    def blobs(self) -> BlobStore:
+        return blob_store_from_url(self.settings.blob_url)
+
+    @classmethod
+    def from_env(cls) -> Runtime:
+        return cls(Settings.from_env())
+
+
+def _progress(
+    rt: Runtime, job_id: uuid.UUID, stage: str, fraction: float, on_progress: ProgressFn | None
+) -> bool:
+    with rt.db.session() as s:
+        alive = repo.start_stage(s, job_id, stage, fraction)
+    if on_progress is not None:
+        on_progress(stage, fraction)
+    return alive
+
+
+def _request(job_request: dict[str, Any]) -> GenerateRequest:
+    return GenerateRequest.model_validate(job_request)
+
+
+def put_blob(rt: Runtime, data: bytes, media_type: str) -> BlobRef:
+    ref = rt.blobs.put(data, media_type)
+    with rt.db.session() as s:
+        repo.record_blob(s, ref)
+    return ref
+
+
+# -- plan ---------------------------------------------------------------------------------
+
+
+def _since(started: float | None) -> float:
+    return time.perf_counter() - started if started is not None else 0.0
+
+
+def plan(
+    rt: Runtime,
+    job_id: uuid.UUID,
+    on_progress: ProgressFn | None = None,
+    started: float | None = None,
+) -> list[int]:
+    """Load and validate the prompt, segment it, store the parts. Returns the batch numbers.
+
+    Re-running plan for the same job rewrites the same part rows (blobs are
+    content-addressed), so a redelivered message is harmless. A finished job returns [].
+    ``started`` (a perf_counter reading at task start) lets the task's wall time be recorded.
+    """
+    from worker.pipeline.io import CloudLimits, read_prompt
+    from worker.pipeline.segment import SEGMENTERS
+    from worker.pipeline.stages import cloud_to_npz, make_batches, prepare_cloud, split_parts
+
+    with rt.db.session() as s:
+        job = repo.get_job(s, job_id)
+        if JobState(job.status).finished:
+            return []
+        request = _request(job.request)
+        if not repo.start_stage(s, job_id, Stage.load, 0.0):
+            return []
+    if on_progress is not None:
+        on_progress(Stage.load, 0.0)
+    t0 = time.perf_counter()
+    prompt = request.prompt
+    data = rt.blobs.get(prompt.blob)
+    limits = CloudLimits(max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes)
+    cloud = read_prompt(
+        data, prompt.format, sample_points=prompt.sample_points, seed=request.seed, limits=limits
+    )
+    cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+    t_load = time.perf_counter() - t0
+
+    _progress(rt, job_id, Stage.segment, 0.0, on_progress)
+    t0 = time.perf_counter()
+    segmenter = SEGMENTERS.get(request.segmenter).build(request.segmenter_config)
+    labels = np.asarray(segmenter.segment(cloud, request.seed), dtype=np.int64)
+    parts = split_parts(cloud, labels)
+    t_segment = time.perf_counter() - t0
+
+    # One blob holds the prompt cloud and its labels; each part row names its segment in it.
+    seg_ref = rt.blobs.put(cloud_to_npz(cloud, labels), "application/x-npz")
+    batches = make_batches(len(parts), request.batch_size)
+    rows = [
+        {
+            "index": i,
+            "batch": b,
+            "segment": parts[i].segment,
+            "point_count": len(parts[i].cloud),
+            "points_key": seg_ref.key,
+        }
+        for b, members in enumerate(batches)
+        for i in members
+    ]
+    with rt.db.session() as s:
+        repo.record_blob(s, seg_ref)
+        repo.add_parts(s, job_id, rows)
+        repo.add_seconds(
+            s,
+            job_id,
+            stages={Stage.load: t_load, Stage.segment: t_segment},
+            tasks={"plan": _since(started)},
+            segmentation_key=seg_ref.key,
+            stage=Stage.generate.value,
+            progress=0.0,
+        )
+    if on_progress is not None:
+        on_progress(Stage.segment, 1.0)
+    return list(range(len(batches)))
+
+
+# -- generate -----------------------------------------------------------------------------
+
+
+def _part_clouds(rt: Runtime, parts: list[tuple[int, str]]) -> list[PointCloud]:
+    """(segment label, segmentation blob key) per part -> that segment's points."""
+    from worker.pipeline.stages import cloud_from_npz
+
+    loaded: dict[str, tuple[PointCloud, IntArray]] = {}
+    out = []
+    for segment, key in parts:
+        if key not in loaded:
+            cloud, labels = cloud_from_npz(rt.blobs.get(key))
+            if labels is None:
+                raise MeshragError(f"segmentation blob {key} has no labels")
+            loaded[key] = (cloud, labels)
+        cloud, labels = loaded[key]
+        out.append(cloud.subset(labels == segment))
+    return out
+
+
+def generate_batch(
+    rt: Runtime,
+    job_id: uuid.UUID,
+    batch: int,
+    on_progress: ProgressFn | None = None,
+    started: float | None = None,
+) -> dict[str, Any]:
+    """Generate every pending part of one batch as one generator call.
+
+    Never raises for a bad part: a part's failure is recorded on its row and in the
+    returned ``{"batch", "status", "parts"}`` dict; the finalizer decides what it means.
+    """
+    from worker.pipeline.assemble import mesh_to_ply
+    from worker.pipeline.generate import GENERATORS
+
+    with rt.db.session() as s:
+        job = repo.get_job(s, job_id)
+        if JobState(job.status).finished:
+            return {"batch": batch, "status": "skipped", "parts": []}
+        request = _request(job.request)
+        todo = [
+            (p.index, p.segment, p.points_key)
+            for p in repo.parts_of(s, job_id, batch)
+            if p.status != "done"
+        ]
+    if not todo:
+        return {"batch": batch, "status": "done", "parts": []}
+    clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
+    generator = GENERATORS.get(request.generator).build(request.generator_config)
+    batch_error = ""
+    t0 = time.perf_counter()
+    try:
+        outcomes = generator.generate(clouds, request.seed)
+    except Exception as exc:  # a generator that breaks its contract fails the batch's parts
+        log.exception("generator %s raised on job %s batch %s", request.generator, job_id, batch)
+        outcomes = None
+        batch_error = f"generator {request.generator!r} raised {type(exc).__name__}: {exc}"
+    seconds = time.perf_counter() - t0
+    if outcomes is not None and len(outcomes) != len(clouds):
+        batch_error = (
+            f"generator {request.generator!r} returned {len(outcomes)} meshes "
+            f"for {len(clouds)} parts"
+        )
+        outcomes = None
+
+    results: list[dict[str, Any]] = []
+    updates: dict[int, dict[str, Any]] = {}
+    blobs: list[BlobRef] = []
+    for k, (index, _, _) in enumerate(todo):
+        outcome = outcomes[k] if outcomes is not None else None
+        if outcome is not None and outcome.mesh is not None and outcome.mesh.n_faces > 0:
+            ref = rt.blobs.put(mesh_to_ply(outcome.mesh), "application/x-ply")
+            blobs.append(ref)
+            updates[index] = {
+                "status": "done",
+                "mesh_key": ref.key,
+                "faces": outcome.mesh.n_faces,
+                "error": None,
+            }
+        else:
+            err = (
+                outcome.error
+                if outcome is not None and outcome.error
+                else "generator returned an empty mesh"
+                if outcome is not None
+                else batch_error
+            )
+            updates[index] = {"status": "failed", "mesh_key": None, "faces": None, "error": err}
+        updates[index]["seconds"] = seconds / len(todo)
+        results.append(
+            {
+                "index": index,
+                "status": updates[index]["status"],
+                "mesh": updates[index]["mesh_key"],
+                "error": updates[index]["error"],
+            }
+        )
+    with rt.db.session() as s:
+        repo.record_blobs(s, blobs)
+        repo.update_parts(s, job_id, updates)
+        progress = repo.generation_progress(s, job_id)
+        repo.add_seconds(
+            s,
+            job_id,
+            stages={Stage.generate: seconds},
+            tasks={"generate": _since(started)},
+            progress=progress,
+        )
+    if on_progress is not None:
+        on_progress(Stage.generate, progress)
+    failed = sum(r["status"] == "failed" for r in results)
+    status = "done" if failed == 0 else ("failed" if failed == len(results) else "partial")
+    return {"batch": batch, "status": status, "parts": results}
+
+
+# -- finalize -----------------------------------------------------------------------------
+
+
+def finalize(
+    rt: Runtime,
+    job_id: uuid.UUID,
+    on_progress: ProgressFn | None = None,
+    started: float | None = None,
+) -> JobResult | None:
+    """Place every generated part, assemble the GLB, and commit the asset's next version.
+
+    The version row, the head move and the job's success are one transaction: a failure
+    anywhere leaves no version behind.
+    """
+    from worker.pipeline.assemble import export_scene, mesh_from_bytes
+    from worker.pipeline.stages import place_part
+
+    with rt.db.session() as s:
+        job = repo.get_job(s, job_id)
+        if JobState(job.status).finished:
+            return JobResult.model_validate(job.result) if job.result else None
+        request = _request(job.request)
+        asset_id = job.asset_id
+        parts = [
+            (
+                p.index,
+                p.segment,
+                p.point_count,
+                p.points_key,
+                p.mesh_key,
+                p.status,
+                p.error,
+                p.faces,
+            )
+            for p in repo.parts_of(s, job_id)
+        ]
+        refs = {p[4]: repo.blob_ref(s, p[4]) for p in parts if p[4]}
+        seg_ref = repo.blob_ref(s, job.segmentation_key) if job.segmentation_key else None
+    if asset_id is None:
+        raise MeshragError(f"job {job_id} has no asset")
+    if not parts:
+        raise GenerationFailed("segmentation produced no parts", stage=Stage.generate)
+    ok = [p for p in parts if p[5] == "done" and p[4]]
+    failed = [p for p in parts if p not in ok]
+    total_points = sum(p[2] for p in parts)
+    failed_points = sum(p[2] for p in failed)
+    if not ok or failed_points > MAX_FAILED_POINT_SHARE * total_points:
+        detail = "; ".join(f"part {p[0]}: {p[6] or p[5]}" for p in failed[:5])
+        raise GenerationFailed(
+            f"{len(failed)} of {len(parts)} parts failed to generate "
+            f"({failed_points} of {total_points} points): {detail}",
+            stage=Stage.generate,
+        )
+
+    _progress(rt, job_id, Stage.retrieve, 0.0, on_progress)
+    placed = []
+    manifests: list[PartManifest] = []
+    retrieve_seconds: list[float] = []
+    clouds = _part_clouds(rt, [(p[1], p[3]) for p in ok])
+    for n, (index, segment, count, _, mesh_key, _, _, faces) in enumerate(ok):
+        assert mesh_key is not None
+        mesh = mesh_from_bytes(rt.blobs.get(mesh_key))
+        cloud = clouds[n]
+        t0 = time.perf_counter()
+        pose, world = place_part(mesh, cloud, seed=request.seed + index)
+        retrieve_seconds.append(time.perf_counter() - t0)
+        placed.append(world)
+        manifests.append(
+            PartManifest(
+                index=index,
+                mesh=refs[mesh_key],
+                transform=pose.final.tolist(),
+                segment=segment,
+                points=count,
+                generator=request.generator,
+                seed=request.seed,
+                faces=int(faces or mesh.n_faces),
+                icp_fitness=pose.fitness,
+                icp_rmse=pose.rmse,
+            )
+        )
+        if on_progress is not None and n % 4 == 3:
+            on_progress(Stage.retrieve, (n + 1) / len(ok))
+
+    # assemble and store take milliseconds: reported to the callback, not written as stages
+    if on_progress is not None:
+        on_progress(Stage.assemble, 0.0)
+    t0 = time.perf_counter()
+    glb = export_scene(placed, "glb", names=[f"part_{m.index:03d}" for m in manifests])
+    t_assemble = time.perf_counter() - t0
+
+    if on_progress is not None:
+        on_progress(Stage.store, 0.0)
+    t0 = time.perf_counter()
+    mesh_ref = rt.blobs.put(glb, "model/gltf-binary")
+    faces_total = sum(m.n_faces for m in placed)
+    vertices_total = sum(len(m.vertices) for m in placed)
+
+    written: list[BlobRef] = []
+
+    def write_blobs(number: int, parent: int | None) -> tuple[BlobRef, BlobRef]:
+        manifest = VersionManifest(
+            asset_id=asset_id,
+            version=number,
+            parent_version=parent,
+            job_id=job_id,
+            segmenter=request.segmenter,
+            generator=request.generator,
+            seed=request.seed,
+            prompt=request.prompt.blob,
+            segmentation=seg_ref,
+            parts=manifests,
+        )
+        data = json.dumps(manifest.model_dump(mode="json"), sort_keys=True).encode()
+        written.append(rt.blobs.put(data, "application/json"))
+        return mesh_ref, written[-1]
+
+    stage_seconds: dict[str, float] = {
+        Stage.retrieve: sum(retrieve_seconds),
+        Stage.assemble: t_assemble,
+    }
+    with rt.db.session() as s:
+        stats = {
+            "parts": len(placed),
+            "faces": faces_total,
+            "vertices": vertices_total,
+            "failed_parts": [p[0] for p in failed],
+            "retrieve_ms_median": 1000 * float(np.median(retrieve_seconds)),
+        }
+        version = repo.commit_version(
+            s,
+            asset_id=asset_id,
+            job_id=job_id,
+            write_blobs=write_blobs,
+            stats=stats,
+            message=request.message,
+        )
+        parent = s.get(type(version), version.parent_id) if version.parent_id else None
+        t_store = time.perf_counter() - t0
+        all_stages = repo.add_seconds(
+            s,
+            job_id,
+            stages={**stage_seconds, Stage.store: t_store},
+            tasks={"finalize": _since(started)},
+        )
+        result = JobResult(
+            asset_id=asset_id,
+            version=version.number,
+            version_id=version.id,
+            parent_version=parent.number if parent else None,
+            mesh=mesh_ref,
+            manifest=written[-1],
+            parts=len(placed),
+            faces=faces_total,
+            vertices=vertices_total,
+            stage_seconds=all_stages,
+        )
+        repo.finish_job(s, job_id, result.model_dump(mode="json"))
+    if on_progress is not None:
+        on_progress(Stage.store, 1.0)
+    return result
+
+
+# -- failure ------------------------------------------------------------------------------
+
+
+def error_info(exc: BaseException, stage: str | None = None) -> ErrorInfo:
+    if isinstance(exc, MeshragError):
+        info = exc.info()
+        return info if info.stage or not stage else info.model_copy(update={"stage": stage})
+    if isinstance(exc, (ValueError, OSError)) and stage in (Stage.load, None):
+        return ErrorInfo(code=ErrorCode.invalid_prompt, message=str(exc), stage=stage)
+    return ErrorInfo(code=ErrorCode.internal, message=f"{type(exc).__name__}: {exc}", stage=stage)
+
+
+def fail(rt: Runtime, job_id: uuid.UUID, exc: BaseException | ErrorInfo) -> bool:
+    """Mark the job failed with a message naming the problem (no-op once finished)."""
+    with rt.db.session() as s:
+        try:
+            stage = repo.get_job(s, job_id).stage
+        except MeshragError:
+            return False
+        info = exc if isinstance(exc, ErrorInfo) else error_info(exc, stage)
+        changed = repo.fail_job(s, job_id, info)
+    if changed:
+        log.warning("job %s failed in %s: %s", job_id, info.stage, info.message)
+    return changed
+
+
+__all__ = ["InvalidPrompt", "Runtime", "fail", "finalize", "generate_batch", "plan"]

@@ -1,0 +1,107 @@
+"""Thin Celery tasks: ids in, small dicts out; the work is in ``worker.service``.
+
+plan (queue ``front``) → chord(header = generate_parts per batch on ``gpu``,
+body = finalize on ``finalize``) with an error callback that marks the job failed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from typing import Any
+
+from celery import chord
+from celery.signals import worker_process_init
+
+from schemas.errors import ErrorCode, ErrorInfo, MeshragError
+from worker import service
+from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, app
+from worker.service import Runtime
+
+log = logging.getLogger("meshrag.tasks")
+_runtime: Runtime | None = None
+
+
+def runtime() -> Runtime:
+    """One Runtime per worker process (engines must not cross a fork)."""
+    global _runtime
+    if _runtime is None:
+        _runtime = Runtime.from_env()
+    return _runtime
+
+
+@worker_process_init.connect
+def _fresh_runtime_after_fork(**_: Any) -> None:
+    global _runtime
+    _runtime = None
+
+
+@app.task(name=TASK_PLAN, bind=True)
+def plan(self: Any, job_id: str) -> dict[str, Any]:
+    started = time.perf_counter()
+    jid = uuid.UUID(job_id)
+    rt = runtime()
+    try:
+        batches = service.plan(rt, jid, started=started)
+    except Exception as exc:
+        service.fail(rt, jid, exc)
+        if not isinstance(exc, MeshragError):
+            log.exception("plan failed for job %s", job_id)
+        return {"job": job_id, "status": "failed"}
+    if not batches:
+        return {"job": job_id, "status": "skipped"}
+    priority = self.request.delivery_info.get("priority") if self.request.delivery_info else None
+    options = {"priority": priority} if priority is not None else {}
+    header = [generate_parts.si(job_id, b).set(**options) for b in batches]
+    body = finalize.si(job_id).set(**options).on_error(on_chord_error.s(job_id))
+    chord(header)(body)
+    return {"job": job_id, "status": "planned", "batches": len(batches)}
+
+
+@app.task(name=TASK_GENERATE)
+def generate_parts(job_id: str, batch: int) -> dict[str, Any]:
+    """Never raises for a bad part; only an infrastructure error fails the chord."""
+    started = time.perf_counter()
+    return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
+
+
+@app.task(name=TASK_FINALIZE)
+def finalize(job_id: str) -> dict[str, Any]:
+    started = time.perf_counter()
+    jid = uuid.UUID(job_id)
+    rt = runtime()
+    try:
+        result = service.finalize(rt, jid, started=started)
+    except Exception as exc:
+        service.fail(rt, jid, exc)
+        if not isinstance(exc, MeshragError):
+            log.exception("finalize failed for job %s", job_id)
+        return {"job": job_id, "status": "failed"}
+    if result is None:
+        return {"job": job_id, "status": "skipped"}
+    return {
+        "job": job_id,
+        "status": "succeeded",
+        "version": result.version,
+        "mesh": result.mesh.key,
+        "manifest": result.manifest.key,
+    }
+
+
+@app.task(name=TASK_ON_ERROR)
+def on_chord_error(
+    request: Any, exc: BaseException | None = None, traceback: Any = None, job_id: str | None = None
+) -> None:
+    """Called when a header task or the body raised: the job ends failed, with the reason."""
+    if job_id is None:  # called old-style with (task_id, job_id)
+        job_id = exc if isinstance(exc, str) else None
+        exc = None
+    if job_id is None:
+        return
+    message = f"{type(exc).__name__}: {exc}" if exc is not None else "a chord task failed"
+    service.fail(
+        runtime(),
+        uuid.UUID(job_id),
+        ErrorInfo(code=ErrorCode.internal, message=message, stage="generate"),
+    )
