@@ -9,6 +9,7 @@ x-meshrag-env: &meshrag-env
   AWS_ACCESS_KEY_ID: meshrag
   AWS_SECRET_ACCESS_KEY: meshrag-secret
   AWS_DEFAULT_REGION: us-east-1
+  MESHRAG_TASK_SENT_EVENTS: "1"
 
 x-meshrag-worker: &meshrag-worker
   build: .
@@ -63,7 +64,7 @@ services:
 
   worker-front:
     <<: *meshrag-worker
-    command: ["meshrag", "worker", "--queues", "front", "--concurrency", "2"]
+    command: ["meshrag", "worker", "--queues", "front", "--concurrency", "2", "--events"]
     healthcheck:
       test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d celery@$$HOSTNAME || exit 1"]
       interval: 30s
@@ -71,7 +72,7 @@ services:
   worker-gpu:
     <<: *meshrag-worker
     # one process per GPU; CUDA is initialised only in the worker child
-    command: ["meshrag", "worker", "--queues", "gpu", "--concurrency", "1"]
+    command: ["meshrag", "worker", "--queues", "gpu", "--concurrency", "1", "--events"]
     environment:
       <<: *meshrag-env
       CUDA_VISIBLE_DEVICES: "0"
@@ -88,7 +89,7 @@ services:
 
   worker-finalize:
     <<: *meshrag-worker
-    command: ["meshrag", "worker", "--queues", "finalize", "--concurrency", "2"]
+    command: ["meshrag", "worker", "--queues", "finalize", "--concurrency", "2", "--events"]
     healthcheck:
       test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d celery@$$HOSTNAME || exit 1"]
       interval: 30s

@@ -89,12 +89,15 @@ def main() -> int:
         batches = 0
         print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
         for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
-            t0 = time.perf_counter()
+            # Both sides: wall = from just before submit to the end timestamp the last task
+            # wrote (job.finished_at here, a Redis key for the bare chord), so how fast the
+            # caller polls does not enter either number.
+            t0 = time.time()
             job = client.submit(GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size))
-            st = client.wait(job, timeout=300, poll=0.005)
-            wall = time.perf_counter() - t0
-            if st.state is not JobState.succeeded or st.result is None:
+            st = client.wait(job, timeout=300, poll=0.02)
+            if st.state is not JobState.succeeded or st.result is None or not st.finished_at:
                 raise SystemExit(f"job failed: {st.error}")
+            wall = st.finished_at.timestamp() - t0
             parts = st.result.parts  # a new seed each run: no blob is a re-write of the last
             batches = -(-parts // args.batch_size)
             with client.rt.db.session() as s:
@@ -116,11 +119,13 @@ def main() -> int:
             }
 
             run = uuid.uuid4().hex
-            t0 = time.perf_counter()
-            bare_app.send_task("bare.plan", args=[run, batches], queue="bench_front")
-            while not r.exists(f"bare:done:{run}"):
-                time.sleep(0.005)
-            bare_wall = time.perf_counter() - t0
+            t0 = time.time()
+            bare_app.send_task(
+                "bare.plan", args=[run, batches], queue="bench_front", ignore_result=True
+            )
+            while (done := r.get(f"bare:done:{run}")) is None:
+                time.sleep(0.02)
+            bare_wall = float(done) - t0
             if i > 0:
                 ours.append(row)
                 bare.append(bare_wall)

@@ -2,9 +2,12 @@
 
 Every backend speaks the same :class:`BlobStore` protocol and uses the same layout.
 A blob's key is the lowercase sha256 hex digest (64 characters) of its bytes, and the
-blob lives at ``<root>/<key[0:2]>/<key[2:4]>/<key>``, for example::
+blob lives at ``<root>/<key[0:2]>/<key>``, for example::
 
-    <root>/9f/86/9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08
+    <root>/9f/9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08
+
+One level of 256 shard folders (as git does): after the first few hundred blobs a put no
+longer creates (and fsyncs) a new folder.
 
 Because the key is derived from the content, putting the same bytes twice yields the
 same key and is harmless, and ``get`` can (and does) verify that what it read still
@@ -32,6 +35,7 @@ import hashlib
 import os
 import re
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 from urllib.parse import unquote, urlsplit
@@ -105,6 +109,23 @@ class BlobStore(Protocol):
         ...
 
 
+def put_many(
+    store: BlobStore, items: Sequence[tuple[bytes, str]], max_workers: int = 8
+) -> list[BlobRef]:
+    """Put several (data, media_type) blobs, in order.
+
+    A store with network round trips (``parallel_puts = True``: S3) runs them on a few
+    threads so the waits overlap; a local store writes them one after another, which was
+    faster here than threads contending for fsync (6 ms vs 7-12 ms for nine blobs).
+    """
+    if len(items) <= 1 or not getattr(store, "parallel_puts", False):
+        return [store.put(data, media_type) for data, media_type in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=min(max_workers, len(items))) as pool:
+        return list(pool.map(lambda item: store.put(*item), items))
+
+
 def blob_key(data: bytes) -> str:
     """The content address of ``data``: its sha256 digest as 64 lowercase hex chars."""
     return hashlib.sha256(data).hexdigest()
@@ -122,9 +143,9 @@ def _key_of(ref_or_key: BlobRef | str) -> str:
     return _check_key(ref_or_key.key if isinstance(ref_or_key, BlobRef) else ref_or_key)
 
 
-def _relative_parts(key: str) -> tuple[str, str, str]:
-    """``(key[0:2], key[2:4], key)``: the sharded location of a blob under the root."""
-    return key[0:2], key[2:4], key
+def _relative_parts(key: str) -> tuple[str, str]:
+    """``(key[0:2], key)``: the sharded location of a blob under the root."""
+    return key[0:2], key
 
 
 def _verified(key: str, data: bytes, where: str) -> bytes:
@@ -150,7 +171,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 class LocalBlobStore:
-    """Blobs as files under ``root/ab/cd/<key>`` on a local file system.
+    """Blobs as files under ``root/ab/<key>`` on a local file system.
 
     ``root`` is made absolute (``~`` expanded) and created on the first ``put``.
     Writes go to a temp file (``.<key>.<random>.tmp``) in the blob's own directory,
@@ -223,10 +244,12 @@ class FsspecBlobStore:
             ``endpoint_url`` of its own, the variable's value is used as the endpoint.
             The caller's dict is not modified.
 
-    Objects live at ``<bucket>/<prefix>/ab/cd/<key>``. An S3 PUT is atomic, so no
+    Objects live at ``<bucket>/<prefix>/ab/<key>``. An S3 PUT is atomic, so no
     temp-object dance is needed; ``put`` always uploads (repairing a corrupt copy)
     and sets the object's ``Content-Type`` to ``media_type``.
     """
+
+    parallel_puts = True
 
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
         import fsspec  # imported here so this module loads without fsspec/s3fs

@@ -54,6 +54,21 @@ def blob_ref(session: Session, key: str) -> BlobRef:
     return BlobRef(key=blob.key, size=blob.size, media_type=blob.media_type)
 
 
+def blob_refs(session: Session, keys: Sequence[str]) -> dict[str, BlobRef]:
+    """Refs for many keys in one query; a key the database does not know is NotFound."""
+    wanted = set(keys)
+    if not wanted:
+        return {}
+    rows = session.execute(
+        select(Blob.key, Blob.size, Blob.media_type).where(Blob.key.in_(wanted))
+    ).all()
+    found = {r.key: BlobRef(key=r.key, size=r.size, media_type=r.media_type) for r in rows}
+    missing = wanted - set(found)
+    if missing:
+        raise NotFound(f"blob {sorted(missing)[0]} is not recorded in the database")
+    return found
+
+
 # -- assets -------------------------------------------------------------------------------
 
 
@@ -134,8 +149,7 @@ def commit_version(
         or 0
     ) + 1
     mesh, manifest = write_blobs(number, parent.number if parent else None)
-    record_blob(session, mesh)
-    record_blob(session, manifest)
+    record_blobs(session, [mesh, manifest])
     version = AssetVersion(
         asset_id=asset_id,
         number=number,

@@ -5,6 +5,8 @@ Importing this module does not import the pipeline; tasks live in ``worker.tasks
 
 from __future__ import annotations
 
+import os
+
 from celery import Celery
 from kombu import Queue
 
@@ -42,6 +44,7 @@ def make_app(settings: Settings | None = None) -> Celery:
             "visibility_timeout": VISIBILITY_TIMEOUT_S,
             "queue_order_strategy": "priority",
             "priority_steps": list(range(10)),
+            "socket_connect_timeout": 5,
         },
         result_backend_transport_options={"visibility_timeout": VISIBILITY_TIMEOUT_S},
         result_expires=24 * 3600,
@@ -56,8 +59,16 @@ def make_app(settings: Settings | None = None) -> Celery:
         task_track_started=False,
         worker_hijack_root_logger=False,
         broker_connection_retry_on_startup=True,
-        worker_send_task_events=True,
-        task_send_sent_event=True,
+        # a web request that submits should learn within seconds that the broker is down
+        task_publish_retry_policy={
+            "max_retries": 3,
+            "interval_start": 0,
+            "interval_step": 0.5,
+            "interval_max": 1,
+        },
+        # Task events (for Flower) cost a Redis publish per state change: opt in with
+        # `meshrag worker --events` and MESHRAG_TASK_SENT_EVENTS=1 on the submitting side.
+        task_send_sent_event=os.environ.get("MESHRAG_TASK_SENT_EVENTS") == "1",
     )
     return app
 

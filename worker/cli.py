@@ -42,20 +42,22 @@ def _request(args: argparse.Namespace, client: Any) -> Any:
 
 
 def _follow(client: Any, job_id: uuid.UUID, show: bool) -> JobStatus:
-    """Wait for the job, one progress bar per stage (on stderr) while it runs."""
+    """Wait for the job, showing progress on stderr: a bar per stage on a terminal, one line
+    per stage otherwise (logs, CI)."""
     import time
 
     bars: dict[str, Any] = {}
-    if show:
-        from tqdm import tqdm
+    tty = show and sys.stderr.isatty()
     last_stage: str | None = None
     while True:
         st = client.status(job_id)
-        if show and st.stage and st.stage in STAGES:
-            if st.stage != last_stage:
-                if last_stage is not None and last_stage in bars:
-                    bars[last_stage].n = 100
-                    bars[last_stage].close()
+        if show and st.stage in STAGES and st.stage != last_stage:
+            if last_stage in bars:
+                bars[last_stage].n = 100
+                bars[last_stage].close()
+            if tty:
+                from tqdm import tqdm
+
                 bars[st.stage] = tqdm(
                     total=100,
                     desc=f"{st.stage:>8}",
@@ -63,16 +65,17 @@ def _follow(client: Any, job_id: uuid.UUID, show: bool) -> JobStatus:
                     bar_format="{desc} |{bar}| {n:3.0f}%",
                     file=sys.stderr,
                 )
-                last_stage = st.stage
-            bar = bars[st.stage]
-            bar.n = round(100 * st.progress)
-            bar.refresh()
+            else:
+                print(f"meshrag: {st.stage}", file=sys.stderr)
+            last_stage = st.stage
+        if tty and st.stage in bars:
+            bars[st.stage].n = round(100 * st.progress)
+            bars[st.stage].refresh()
         if st.state.finished:
             for bar in bars.values():
-                if not bar.disable:
-                    if st.state is JobState.succeeded:
-                        bar.n = 100
-                    bar.close()
+                if st.state is JobState.succeeded:
+                    bar.n = 100
+                bar.close()
             return st
         time.sleep(0.05)
 
@@ -226,6 +229,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     ]
     if args.hostname:
         argv += ["--hostname", args.hostname]
+    if args.events:
+        argv.append("--task-events")
     app.worker_main(argv)
     return 0
 
@@ -298,6 +303,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
     p.add_argument("--loglevel", default="info")
     p.add_argument("--hostname")
+    p.add_argument("--events", action="store_true", help="send task events (for Flower)")
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the wire contract")

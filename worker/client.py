@@ -11,11 +11,14 @@ import hashlib
 import json
 import time
 import uuid
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy.exc import IntegrityError
+
 from schemas.blobs import BlobRef
-from schemas.errors import ErrorInfo, InvalidPrompt, InvalidRequest, NotFound
+from schemas.errors import ErrorCode, ErrorInfo, InvalidPrompt, InvalidRequest, NotFound
 from schemas.jobs import JobResult, JobState, JobStatus
 from schemas.prompts import PointCloudPrompt
 from schemas.requests import GenerateRequest
@@ -24,7 +27,12 @@ from storage import repo
 from storage.models import Asset, AssetVersion
 from worker.config import Settings
 from worker.pipeline.plugins import Registry
-from worker.service import Runtime, put_blob
+from worker.service import Runtime, fail, put_blob
+
+
+def _utc(t: datetime) -> datetime:
+    """SQLite hands timestamps back naive; they were written in UTC."""
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
 def _request_hash(request: GenerateRequest) -> str:
@@ -128,12 +136,37 @@ class Client:
         """
         if validate:
             self.validate(request)
+        try:
+            job_id, created = self._insert_job(request)
+        except IntegrityError:
+            if request.idempotency_key is None:
+                raise
+            # a concurrent submit with the same key won the insert: that job is this one
+            job_id, created = self._insert_job(request)
+        if created:
+            try:
+                self._dispatch(job_id, request.priority)
+            except Exception as exc:
+                # the row committed but no worker will hear of it: say so, do not leave it
+                # queued forever
+                fail(
+                    self.rt,
+                    job_id,
+                    ErrorInfo(
+                        code=ErrorCode.internal,
+                        message=f"could not enqueue the job: {type(exc).__name__}: {exc}",
+                    ),
+                )
+                raise
+        return job_id
+
+    def _insert_job(self, request: GenerateRequest) -> tuple[uuid.UUID, bool]:
         with self.rt.db.session() as s:
             asset_id = request.asset_id
+            existing = None
+            if request.idempotency_key is not None:
+                existing = repo.find_job_by_key(s, request.idempotency_key)
             if asset_id is None:
-                existing = None
-                if request.idempotency_key is not None:
-                    existing = repo.find_job_by_key(s, request.idempotency_key)
                 asset_id = (
                     existing.asset_id if existing else repo.create_asset(s, request.asset_name).id
                 )
@@ -145,10 +178,7 @@ class Client:
                 idempotency_key=request.idempotency_key,
                 priority=request.priority,
             )
-            job_id = job.id
-        if created:
-            self._dispatch(job_id, request.priority)
-        return job_id
+            return job.id, created
 
     def _dispatch(self, job_id: uuid.UUID, priority: int) -> None:
         if self.settings.embedded:
@@ -161,7 +191,11 @@ class Client:
         if self._celery is None:
             self._celery = make_app(self.settings)
         # Celery's Redis priority: lower number first, as in the request.
-        self._celery.send_task(TASK_PLAN, args=[str(job_id)], queue="front", priority=priority)
+        # ignore_result: status lives in the database; a result subscription would only add
+        # a round trip (and a long retry loop when Redis is down)
+        self._celery.send_task(
+            TASK_PLAN, args=[str(job_id)], queue="front", priority=priority, ignore_result=True
+        )
 
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
         jid = uuid.UUID(str(job_id))
@@ -178,9 +212,9 @@ class Client:
                 result=JobResult.model_validate(job.result) if job.result else None,
                 stage_seconds=job.stage_seconds or {},
                 task_seconds=job.task_seconds or {},
-                created_at=job.created_at,
-                updated_at=job.updated_at,
-                finished_at=job.finished_at,
+                created_at=_utc(job.created_at),
+                updated_at=_utc(job.updated_at),
+                finished_at=_utc(job.finished_at) if job.finished_at else None,
             )
 
     def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.1) -> JobStatus:
@@ -212,7 +246,7 @@ class Client:
                 asset_id=a.id,
                 name=a.name,
                 head=head.number if head else None,
-                created_at=a.created_at,
+                created_at=_utc(a.created_at),
             )
 
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
@@ -227,7 +261,7 @@ class Client:
                     number=v.number,
                     parent=numbers.get(v.parent_id) if v.parent_id else None,
                     job_id=v.job_id,
-                    created_at=v.created_at,
+                    created_at=_utc(v.created_at),
                     message=v.message,
                     parts=int(v.stats.get("parts", 0)),
                     faces=int(v.stats.get("faces", 0)),

@@ -30,23 +30,18 @@ class Cluster:
     def start(self, name: str, queues: str, app: str | None = None, concurrency: int = 1) -> None:
         """Start a worker for ``queues``; ``app`` is a Celery app path (default: meshrag's)."""
         host = f"{name}-{uuid.uuid4().hex[:6]}@%h"
+        common = [
+            "--concurrency",
+            str(concurrency),
+            "--pool",
+            "prefork",
+            "--hostname",
+            host,
+            "--loglevel",
+            "info",
+        ]
         if app is None:
-            argv = [
-                sys.executable,
-                "-m",
-                "worker.cli",
-                "worker",
-                "--queues",
-                queues,
-                "--concurrency",
-                str(concurrency),
-                "--pool",
-                "prefork",
-                "--hostname",
-                host,
-                "--loglevel",
-                "info",
-            ]
+            argv = [sys.executable, "-m", "worker.cli", "worker", "--queues", queues, *common]
         else:
             argv = [
                 sys.executable,
@@ -57,14 +52,7 @@ class Cluster:
                 "worker",
                 "-Q",
                 queues,
-                "--concurrency",
-                str(concurrency),
-                "--pool",
-                "prefork",
-                "--hostname",
-                host,
-                "--loglevel",
-                "info",
+                *common,
                 "--without-gossip",
                 "--without-mingle",
             ]

@@ -25,7 +25,7 @@ from schemas.jobs import JobResult, JobState, Stage
 from schemas.requests import GenerateRequest
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
-from storage.blobs import BlobStore, blob_store_from_url
+from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
 from worker.config import Settings
 from worker.pipeline.types import IntArray, PointCloud
@@ -227,12 +227,17 @@ def generate_batch(
 
     results: list[dict[str, Any]] = []
     updates: dict[int, dict[str, Any]] = {}
-    blobs: list[BlobRef] = []
+    good = [
+        (k, o.mesh)
+        for k, o in enumerate(outcomes or [])
+        if o is not None and o.mesh is not None and o.mesh.n_faces > 0
+    ]
+    blobs = put_many(rt.blobs, [(mesh_to_ply(mesh), "application/x-ply") for _, mesh in good])
+    mesh_refs = {k: ref for (k, _), ref in zip(good, blobs, strict=True)}
     for k, (index, _, _) in enumerate(todo):
         outcome = outcomes[k] if outcomes is not None else None
-        if outcome is not None and outcome.mesh is not None and outcome.mesh.n_faces > 0:
-            ref = rt.blobs.put(mesh_to_ply(outcome.mesh), "application/x-ply")
-            blobs.append(ref)
+        if k in mesh_refs and outcome is not None and outcome.mesh is not None:
+            ref = mesh_refs[k]
             updates[index] = {
                 "status": "done",
                 "mesh_key": ref.key,
@@ -311,8 +316,10 @@ def finalize(
             )
             for p in repo.parts_of(s, job_id)
         ]
-        refs = {p[4]: repo.blob_ref(s, p[4]) for p in parts if p[4]}
-        seg_ref = repo.blob_ref(s, job.segmentation_key) if job.segmentation_key else None
+        seg_key = job.segmentation_key
+        refs = repo.blob_refs(s, [p[4] for p in parts if p[4]] + ([seg_key] if seg_key else []))
+        seg_ref = refs[seg_key] if seg_key else None
+        repo.start_stage(s, job_id, Stage.retrieve, 0.0)
     if asset_id is None:
         raise MeshragError(f"job {job_id} has no asset")
     if not parts:
@@ -329,7 +336,8 @@ def finalize(
             stage=Stage.generate,
         )
 
-    _progress(rt, job_id, Stage.retrieve, 0.0, on_progress)
+    if on_progress is not None:
+        on_progress(Stage.retrieve, 0.0)
     placed = []
     manifests: list[PartManifest] = []
     retrieve_seconds: list[float] = []

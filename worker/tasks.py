@@ -9,7 +9,8 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from celery import chord
 from celery.signals import worker_process_init
@@ -20,6 +21,7 @@ from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, a
 from worker.service import Runtime
 
 log = logging.getLogger("meshrag.tasks")
+T = TypeVar("T")
 _runtime: Runtime | None = None
 
 
@@ -37,17 +39,30 @@ def _fresh_runtime_after_fork(**_: Any) -> None:
     _runtime = None
 
 
-@app.task(name=TASK_PLAN, bind=True)
-def plan(self: Any, job_id: str) -> dict[str, Any]:
-    started = time.perf_counter()
+def _or_fail(
+    job_id: str, what: str, call: Callable[[Runtime, uuid.UUID], T]
+) -> tuple[bool, T | None]:
+    """Run a stage: (True, its value), or on any error mark the job failed with the reason
+    and return (False, None).
+
+    Bad input (a MeshragError) is the job's failure, not the worker's: no traceback logged.
+    """
     jid = uuid.UUID(job_id)
     rt = runtime()
     try:
-        batches = service.plan(rt, jid, started=started)
+        return True, call(rt, jid)
     except Exception as exc:
         service.fail(rt, jid, exc)
         if not isinstance(exc, MeshragError):
-            log.exception("plan failed for job %s", job_id)
+            log.exception("%s failed for job %s", what, job_id)
+        return False, None
+
+
+@app.task(name=TASK_PLAN, bind=True)
+def plan(self: Any, job_id: str) -> dict[str, Any]:
+    started = time.perf_counter()
+    ok, batches = _or_fail(job_id, "plan", lambda rt, jid: service.plan(rt, jid, started=started))
+    if not ok:
         return {"job": job_id, "status": "failed"}
     if not batches:
         return {"job": job_id, "status": "skipped"}
@@ -69,14 +84,10 @@ def generate_parts(job_id: str, batch: int) -> dict[str, Any]:
 @app.task(name=TASK_FINALIZE)
 def finalize(job_id: str) -> dict[str, Any]:
     started = time.perf_counter()
-    jid = uuid.UUID(job_id)
-    rt = runtime()
-    try:
-        result = service.finalize(rt, jid, started=started)
-    except Exception as exc:
-        service.fail(rt, jid, exc)
-        if not isinstance(exc, MeshragError):
-            log.exception("finalize failed for job %s", job_id)
+    ok, result = _or_fail(
+        job_id, "finalize", lambda rt, jid: service.finalize(rt, jid, started=started)
+    )
+    if not ok:
         return {"job": job_id, "status": "failed"}
     if result is None:
         return {"job": job_id, "status": "skipped"}

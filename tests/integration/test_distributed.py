@@ -143,3 +143,36 @@ def test_unknown_job_is_not_found(dclient: Client) -> None:
 
     with pytest.raises(NotFound):
         dclient.status(uuid.uuid4())
+
+
+def test_header_task_error_runs_the_error_callback(
+    dclient: Client, cluster: Cluster, chair_ply: Path
+) -> None:
+    """The blob store loses a job's segmentation between plan and generate: the generate
+    task raises, the chord's error callback marks the job failed with the reason."""
+    import time
+
+    from storage.blobs import LocalBlobStore
+
+    cluster.stop("gpu")
+    try:
+        prompt = dclient.upload_prompt(chair_ply)
+        job = dclient.submit(GenerateRequest(prompt=prompt, segmenter="whole"))
+        deadline = time.monotonic() + 60
+        while dclient.status(job).stage != "generate":
+            assert time.monotonic() < deadline, dclient.status(job)
+            time.sleep(0.05)
+        with dclient.rt.db.session() as s:
+            seg_key = repo.get_job(s, job).segmentation_key
+        assert seg_key is not None
+        store = dclient.rt.blobs
+        assert isinstance(store, LocalBlobStore)
+        store.path_for(seg_key).unlink()
+    finally:
+        cluster.start("gpu", "gpu")
+        cluster.wait_ready(["gpu"])
+    st = dclient.wait(job, timeout=120)
+    assert st.state is JobState.failed
+    assert st.error is not None and seg_key in st.error.message
+    with dclient.rt.db.session() as s:
+        assert s.query(AssetVersion).filter(AssetVersion.job_id == job).count() == 0

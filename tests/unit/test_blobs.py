@@ -94,7 +94,7 @@ def s3_env(moto_endpoint: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) 
 
 def _sharded(key: str) -> str:
     """The documented layout, computed independently of the implementation."""
-    return f"{key[:2]}/{key[2:4]}/{key}"
+    return f"{key[:2]}/{key}"
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -140,7 +140,7 @@ def test_round_trip(backend: Backend) -> None:
     assert ref.media_type == "model/gltf-binary"
     assert backend.store.get(ref) == data
     assert backend.store.get(ref.key) == data
-    assert backend.raw_exists(ref.key), "blob not stored under root/ab/cd/<key>"
+    assert backend.raw_exists(ref.key), "blob not stored under root/ab/<key>"
 
 
 def test_default_media_type_and_empty_blob(backend: Backend) -> None:
@@ -233,7 +233,7 @@ def test_local_layout_is_sharded(tmp_path: Path) -> None:
     store = LocalBlobStore(tmp_path / "blobs")
     data = _bytes(9)
     ref = store.put(data)
-    expected = tmp_path / "blobs" / ref.key[:2] / ref.key[2:4] / ref.key
+    expected = tmp_path / "blobs" / ref.key[:2] / ref.key
     assert _files_under(tmp_path / "blobs") == [expected]
     assert expected.read_bytes() == data
     assert store.url == (tmp_path / "blobs").resolve().as_uri()
@@ -358,3 +358,25 @@ def test_from_url_unknown_scheme(url: str) -> None:
 def test_from_url_malformed(url: str) -> None:
     with pytest.raises(ValueError):
         blob_store_from_url(url)
+
+
+def test_a_job_runs_end_to_end_on_s3_blobs(
+    s3_env: str, s3_client: Any, home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Embedded mode with MESHRAG_BLOB_URL=s3://…: prompt, parts, GLB and manifest in S3."""
+    from schemas import GenerateRequest, JobState
+    from worker.client import Client
+    from worker.config import Settings
+
+    monkeypatch.setenv("MESHRAG_BLOB_URL", f"s3://{BUCKET}/jobs")
+    client = Client(Settings.from_env())
+    assert isinstance(client.rt.blobs, FsspecBlobStore)
+    prompt = client.upload_prompt(chair_ply)
+    st = client.wait(client.submit(GenerateRequest(prompt=prompt)), timeout=120)
+    assert st.state is JobState.succeeded, st.error
+    assert st.result is not None and st.result.parts > 1
+    listed = s3_client.list_objects_v2(Bucket=BUCKET, Prefix="jobs/")
+    keys = {obj["Key"].rsplit("/", 1)[-1] for obj in listed.get("Contents", [])}
+    assert {prompt.blob.key, st.result.mesh.key, st.result.manifest.key} <= keys
+    manifest = client.manifest(st.result.asset_id)
+    assert {p.mesh.key for p in manifest.parts} <= keys

@@ -1,0 +1,127 @@
+"""The README's commands, run as a user would: `meshrag …` in a subprocess."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import trimesh
+
+pytestmark = pytest.mark.e2e
+
+SHARED_CHAIR = (
+    Path(__file__).resolve().parents[2].parent / "shared/data/meshes/finegrained__ChairNoArms1.obj"
+)
+
+
+def meshrag(home: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
+    env["MESHRAG_HOME"] = str(home)
+    proc = subprocess.run(
+        [sys.executable, "-m", "worker.cli", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"meshrag {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
+    return proc
+
+
+def test_demo_writes_a_glb_and_prints_its_path(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "worker.cli", "demo", "--quiet"],
+        env={
+            **{k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")},
+            "MESHRAG_HOME": str(tmp_path / "home"),
+        },
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    out = tmp_path / "meshrag-demo.glb"
+    assert f"wrote {out.resolve()}" in proc.stdout
+    scene = trimesh.load(out, file_type="glb")
+    assert len(scene.graph.nodes_geometry) > 1
+
+
+def _generate_twice_and_history(home: Path, prompt: Path, tmp_path: Path) -> None:
+    out = tmp_path / "x.glb"
+    first = json.loads(
+        meshrag(home, "generate", str(prompt), "--out", str(out), "--json", "--quiet").stdout
+    )
+    assert first["version"] == 1 and first["parent"] is None and first["parts"] > 1
+    scene = trimesh.load(io.BytesIO(out.read_bytes()), file_type="glb")
+    assert len(scene.graph.nodes_geometry) == first["parts"]
+    assert set(first["stage_seconds"]) >= {"load", "segment", "generate", "retrieve"}
+
+    second = json.loads(
+        meshrag(
+            home, "generate", str(prompt), "--asset", first["asset"], "--json", "--quiet"
+        ).stdout
+    )
+    assert (second["version"], second["parent"]) == (2, 1)
+    history = json.loads(meshrag(home, "history", first["asset"], "--json").stdout)
+    assert [(v["number"], v["parent"]) for v in history] == [(1, None), (2, 1)]
+    table = meshrag(home, "history", first["asset"]).stdout
+    assert table.count(first["job"]) == 1
+
+    exported = tmp_path / "v1.obj"
+    meshrag(home, "export", first["asset"], "--version", "1", "--out", str(exported))
+    assert trimesh.load(exported, force="mesh").faces.shape[0] == first["faces"]
+    status = json.loads(meshrag(home, "status", first["job"], "--json").stdout)
+    assert status["state"] == "succeeded"
+
+
+def test_generate_twice_makes_versions_1_and_2(tmp_path: Path, chair_ply: Path) -> None:
+    _generate_twice_and_history(tmp_path / "home", chair_ply, tmp_path)
+
+
+@pytest.mark.skipif(not SHARED_CHAIR.exists(), reason="../shared/data is not beside the checkout")
+def test_readme_acceptance_on_the_shared_chair(tmp_path: Path) -> None:
+    _generate_twice_and_history(tmp_path / "home", SHARED_CHAIR, tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("name", "data", "args", "needle"),
+    [
+        ("empty.ply", b"", [], "empty"),
+        ("few.xyz", b"0 0 0\n1 1 1\n", [], "2 points"),
+        ("ok.xyz", None, ["--segmenter", "sam9"], "unknown segmenter 'sam9'"),
+        ("ok.xyz", None, ["--generator", "nope"], "unknown generator 'nope'"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_problem(
+    tmp_path: Path, name: str, data: bytes | None, args: list[str], needle: str
+) -> None:
+    path = tmp_path / name
+    if data is None:
+        import numpy as np
+
+        np.savetxt(path, np.random.default_rng(0).normal(size=(200, 3)))
+    else:
+        path.write_bytes(data)
+    proc = meshrag(tmp_path / "home", "generate", str(path), *args, "--quiet", check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_directory_prompt_is_refused(tmp_path: Path) -> None:
+    proc = meshrag(tmp_path / "home", "generate", str(tmp_path), check=False)
+    assert proc.returncode == 2
+    assert "is a directory" in proc.stderr
+
+
+def test_submit_without_a_broker_says_what_to_do(tmp_path: Path, chair_ply: Path) -> None:
+    proc = meshrag(tmp_path / "home", "submit", str(chair_ply), check=False)
+    assert proc.returncode == 2
+    assert "MESHRAG_BROKER_URL" in proc.stderr
