@@ -235,6 +235,72 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from worker.evaluate import (
+        EvalReport,
+        batch_sweep,
+        evaluate_object,
+        find_meshes,
+        plot_sweep,
+    )
+
+    folder = Path(args.folder)
+    paths = find_meshes(folder)[: args.limit or None]
+    if not paths:
+        print(f"meshrag: no meshes in {folder}", file=sys.stderr)
+        return 2
+    labels = Path(args.labels) if args.labels else folder.parent / "part-labels"
+    report = EvalReport(
+        objects=[],
+        settings={
+            "folder": str(folder),
+            "points": args.points,
+            "seed": args.seed,
+            "segmenter": args.segmenter,
+            "generator": args.generator,
+            "batch_size": args.batch_size,
+            "samples": args.samples,
+        },
+    )
+    for path in tqdm(paths, desc="eval", unit="mesh", file=sys.stderr, disable=args.quiet):
+        try:
+            report.objects.append(
+                evaluate_object(
+                    path,
+                    points=args.points,
+                    seed=args.seed,
+                    segmenter=args.segmenter,
+                    generator=args.generator,
+                    batch_size=args.batch_size,
+                    samples=args.samples,
+                    labels_dir=labels if labels.is_dir() else None,
+                )
+            )
+        except (ValueError, MeshragError) as exc:
+            print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
+    sizes = [int(s) for s in args.sweep.split(",") if s.strip()]
+    if sizes:
+        report.sweep = batch_sweep(
+            paths,
+            sizes,
+            points=args.points,
+            seed=args.seed,
+            segmenter=args.segmenter,
+            generator=args.generator,
+        )
+    if args.plot and report.sweep:
+        plot_sweep(report.sweep, Path(args.plot), title=f"{args.generator}: {len(paths)} objects")
+    if args.json:
+        Path(args.json).write_text(report.to_json())
+    markdown = report.to_markdown()
+    if args.markdown:
+        Path(args.markdown).write_text(markdown)
+    print(markdown)
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     from schemas import json_schema
 
@@ -305,6 +371,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--hostname")
     p.add_argument("--events", action="store_true", help="send task events (for Flower)")
     p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("eval", help="score the method (and the generator alone) on meshes")
+    p.add_argument("folder", help="a folder of meshes (obj, ply, stl, off, glb)")
+    p.add_argument("--json", help="write every number, per object, here")
+    p.add_argument("--markdown", help="write the tables here (they are printed too)")
+    p.add_argument("--plot", help="write the batch-size sweep as a PNG here")
+    p.add_argument("--labels", help="part-label PLYs (default: FOLDER/../part-labels)")
+    p.add_argument("--points", type=int, default=8192)
+    p.add_argument("--samples", type=int, default=30_000, help="surface samples per metric")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--segmenter", default="convex")
+    p.add_argument("--generator", default="hull")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--sweep", default="1,2,4,8,16", help="batch sizes to time ('' to skip)")
+    p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the wire contract")
     p.set_defaults(func=cmd_schema)

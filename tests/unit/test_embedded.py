@@ -84,8 +84,8 @@ def test_same_idempotency_key_same_job(client: Client, chair_ply: Path) -> None:
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [
-        ("segmenter", "nope", "unknown segmenter 'nope'; known: convex, whole"),
-        ("generator", "meshanything9", "unknown generator 'meshanything9'; known: hull"),
+        ("segmenter", "nope", r"unknown segmenter 'nope'; known: .*convex.*whole"),
+        ("generator", "meshanything9", r"unknown generator 'meshanything9'; known: .*hull"),
     ],
 )
 def test_unknown_plugin_refused_at_submit(

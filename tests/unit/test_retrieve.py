@@ -63,6 +63,18 @@ def test_coarse_transform_of_a_flat_source_keeps_unit_scale_on_that_axis() -> No
     np.testing.assert_allclose(apply_transform(src, t), tgt, atol=1e-12)
 
 
+def test_a_flat_target_still_gives_an_invertible_transform() -> None:
+    """A planar part (zero extent on one axis) against a thickened mesh: no singular map."""
+    rng = np.random.default_rng(2)
+    tgt = np.c_[rng.uniform(-1, 1, size=(200, 2)), np.zeros(200)]
+    mesh = trimesh.creation.box(extents=(2.0, 2.0, 0.002))
+    t = coarse_transform(tgt, np.asarray(mesh.vertices))
+    assert abs(np.linalg.det(t[:3, :3])) > 0
+    part = PointCloud(tgt, np.tile([0.0, 0.0, 1.0], (200, 1)))
+    pose = retrieve_pose(MeshData(np.asarray(mesh.vertices), np.asarray(mesh.faces)), part)
+    assert np.isfinite(pose.final).all()
+
+
 def test_transform_normals_stays_perpendicular_under_non_uniform_scale() -> None:
     mesh = _part(1)
     t = _move(1, 0.0)

@@ -34,9 +34,12 @@ def coarse_transform(target: FloatArray, source: FloatArray) -> FloatArray:
     """The box-to-box transform taking ``source`` (m,3) onto ``target`` (n,3): (4,4) float.
 
     Axes where the source is flat keep scale 1 (no division by zero); the centres still meet.
+    A flat target (a planar part) keeps a sliver of its largest extent on the flat axis, so
+    the transform stays invertible (normals, ICP) instead of collapsing the mesh to a plane.
     """
     c_p, e_p = aabb(target)
     c_m, e_m = aabb(source)
+    e_p = np.maximum(e_p, 1e-6 * float(e_p.max()))
     scale = np.where(e_m > _EPS * max(1.0, float(e_m.max())), e_p / np.maximum(e_m, _EPS), 1.0)
     t = np.eye(4)
     t[:3, :3] = np.diag(scale)

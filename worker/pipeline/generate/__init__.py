@@ -40,6 +40,31 @@ class HullConfig(BaseModel):
     face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
 
 
+class SurfaceConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
+    depth: int = Field(default=6, ge=4, le=10, description="Poisson octree depth")
+    trim: float = Field(
+        default=0.01, ge=0.0, lt=1.0, description="drop vertices under this density quantile"
+    )
+    cover_tolerance: float = Field(
+        default=0.04, gt=0.0, description="normalized distance a point counts as covered"
+    )
+    min_cover: float = Field(
+        default=0.9, ge=0.0, le=1.0, description="below this share of covered points, use the hull"
+    )
+
+
+class AutoConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
+    concavity: float = Field(
+        default=0.03, gt=0.0, description="hull when the part's hull stays this close to it"
+    )
+
+
 GENERATORS: Registry[Generator] = Registry("generator", "meshrag.generators")
 
 GENERATORS.register(
@@ -51,5 +76,115 @@ GENERATORS.register(
         ),
         target="worker.pipeline.generate.hull:HullGenerator",
         summary="convex hull of the part, decimated to the face budget",
+    )
+)
+GENERATORS.register(
+    PluginSpec(
+        name="surface",
+        config=SurfaceConfig,
+        needs=PluginNeeds(
+            device="cpu", normals=True, normalization="aabb_center_max_abs_unit", batch_size=64
+        ),
+        target="worker.pipeline.generate.surface:SurfaceGenerator",
+        summary="Poisson surface of the part, trimmed and decimated to the face budget",
+    )
+)
+GENERATORS.register(
+    PluginSpec(
+        name="auto",
+        config=AutoConfig,
+        needs=PluginNeeds(
+            device="cpu", normals=True, normalization="aabb_center_max_abs_unit", batch_size=64
+        ),
+        target="worker.pipeline.generate.surface:AutoGenerator",
+        summary="hull for nearly convex parts, surface for the others",
+    )
+)
+
+# -- autoregressive mesh models (GPU) -------------------------------------------------------
+# Their implementations import torch; these configs and specs stay light.
+
+import pathlib  # noqa: E402
+from typing import Literal  # noqa: E402
+
+
+def _env_path(var: str) -> pathlib.Path | None:
+    import os
+
+    value = os.environ.get(var, "").strip()
+    return pathlib.Path(value) if value else None
+
+
+class AutoregressiveConfig(BaseModel):
+    """Settings both autoregressive generators share; see their subclasses for defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    weights: pathlib.Path | None = Field(
+        default=None, description="local checkpoint file or directory; never downloaded"
+    )
+    device: Literal["cuda", "cpu"] = "cuda"
+    dtype: Literal["auto", "float32", "float16", "bfloat16"] = Field(
+        default="auto", description="auto: float16 on CUDA, float32 on CPU"
+    )
+    batch_size: int = Field(default=8, ge=1, le=64, description="parts per network call")
+    max_new_tokens: int = Field(default=10_000, ge=9, le=200_000, description="tokens per part")
+    temperature: float = Field(default=0.5, ge=0.0, le=10.0, description="0: greedy decoding")
+    top_k: int = Field(default=50, ge=0, description="0: no top-k filter")
+    top_p: float = Field(default=0.95, gt=0.0, le=1.0)
+    face_budget: int = Field(default=800, ge=1, le=100_000, description="faces per part")
+
+
+class MeshAnythingConfig(AutoregressiveConfig):
+    """MeshAnything V2. Defaults as upstream ``main.py``: greedy decoding (its ``--sampling``
+    uses temperature 1, top-k 50, top-p 0.95) and room for its 1600-face maximum."""
+
+    weights: pathlib.Path | None = Field(
+        default_factory=lambda: _env_path("MESHRAG_MESHANYTHING_WEIGHTS"),
+        description="local checkpoint; default $MESHRAG_MESHANYTHING_WEIGHTS",
+    )
+    max_new_tokens: int = Field(default=10_083, ge=9, le=200_000, description="tokens per part")
+    temperature: float = Field(default=0.0, ge=0.0, le=10.0, description="0: greedy decoding")
+
+
+class BptConfig(AutoregressiveConfig):
+    """BPT. Defaults as upstream ``main.py``: temperature 0.5, top-k 50, top-p 0.95,
+    and its ``max_seq_len`` of 10000 tokens."""
+
+    weights: pathlib.Path | None = Field(
+        default_factory=lambda: _env_path("MESHRAG_BPT_WEIGHTS"),
+        description="local checkpoint; default $MESHRAG_BPT_WEIGHTS",
+    )
+
+
+GENERATORS.register(
+    PluginSpec(
+        name="meshanything_v2",
+        config=MeshAnythingConfig,
+        needs=PluginNeeds(
+            device="gpu",
+            normals=True,
+            points=8192,
+            normalization="aabb_center_max_abs_x0.9995",
+            batch_size=8,
+        ),
+        target="worker.pipeline.generate.meshanything:MeshAnythingGenerator",
+        summary="MeshAnything V2 (adjacent mesh tokenization), output in the unit part frame",
+    )
+)
+
+GENERATORS.register(
+    PluginSpec(
+        name="bpt",
+        config=BptConfig,
+        needs=PluginNeeds(
+            device="gpu",
+            normals=True,
+            points=4096,
+            normalization="aabb_center_longest_side_pm0.95",
+            batch_size=8,
+        ),
+        target="worker.pipeline.generate.bpt:BptGenerator",
+        summary="BPT (blocked and patchified tokenization), output in the unit part frame",
     )
 )

@@ -66,3 +66,78 @@ SEGMENTERS.register(
         summary="approximate convex decomposition from points alone (kNN graph, spectral splits)",
     )
 )
+
+
+class GeoDecoderConfig(BaseModel):
+    """The geometric mask decoder of Algorithm 1 (see ``geodecoder.py``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    neighbours: int = Field(default=10, ge=3, le=64, description="k of the kNN graph")
+    tolerance_tight: float = Field(
+        default=0.005,
+        ge=0.0,
+        le=1.0,
+        description="convexity tolerance of the tightest of the three nested masks, as a "
+        "fraction of the object's box diagonal: how far a point of a part may lie in front "
+        "of another point's tangent plane",
+    )
+    tolerance_mid: float = Field(default=0.02, ge=0.0, le=1.0, description="of the middle mask")
+    tolerance_loose: float = Field(
+        default=0.06, ge=0.0, le=1.0, description="of the loosest mask (any order: sorted)"
+    )
+
+    @property
+    def tolerances(self) -> tuple[float, float, float]:
+        """The three tolerances, ascending."""
+        tight, mid, loose = sorted((self.tolerance_tight, self.tolerance_mid, self.tolerance_loose))
+        return tight, mid, loose
+
+
+class Algorithm1Config(BaseModel):
+    """Automatic segmentation by prompts, masks and clustering (P3-SAM's Algorithm 1; see
+    ``algorithm1.py``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    work_points: int = Field(
+        default=2048,
+        ge=128,
+        le=8192,
+        description="points the masks are computed on (farthest point sampling); the rest "
+        "follow their nearest neighbour",
+    )
+    n_prompts: int = Field(default=128, ge=1, le=1024, description="prompt points (FPS)")
+    tau_nms: float = Field(
+        default=0.9, gt=0.0, le=1.0, description="mask IoU above which a mask joins a cluster"
+    )
+    drop_clusters_up_to: int = Field(
+        default=2, ge=0, description="clusters with at most this many masks are dropped"
+    )
+    box_iou_merge: float = Field(
+        default=0.5, gt=0.0, le=1.0, description="box IoU above which clusters merge"
+    )
+    tau_recover: float = Field(
+        default=0.7,
+        gt=0.0,
+        le=1.0,
+        description="a discarded mask comes back when more than this share of it is unassigned",
+    )
+    min_part_points: int = Field(
+        default=16,
+        ge=1,
+        description="connected pieces of a label under this many work points join a neighbour",
+    )
+    decoder: GeoDecoderConfig = Field(default_factory=GeoDecoderConfig)
+
+
+SEGMENTERS.register(
+    PluginSpec(
+        name="algorithm1",
+        config=Algorithm1Config,
+        needs=PluginNeeds(device="cpu", normals=True),
+        target="worker.pipeline.segment.algorithm1:Algorithm1Segmenter",
+        summary="P3-SAM's automatic segmentation (prompts, 3 masks each, NMS, merge, recover) "
+        "with a geometric decoder: nested convex regions scored by crease-bounded boundaries",
+    )
+)

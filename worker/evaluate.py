@@ -1,0 +1,347 @@
+"""`meshrag eval`: the paper's evaluation on a folder of meshes.
+
+For each mesh: sample the prompt (8,192 points with normals, seeded), run the method, and
+score the result against the mesh (``worker.pipeline.metrics``). Beside it, the generator
+alone on the whole object (the ``whole`` segmenter, same face budget per generator call):
+the baseline of the paper's Table 1. Also a stage ablation like its Table 3 (generated parts
+unaligned, after the coarse box step, after ICP) and a batch-size sweep of generation time
+like its Figure 4. Where ``part-labels/<stem>.ply`` exists (colour = ground-truth part),
+segmentation is scored by mean best-match IoU both ways.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worker.pipeline.metrics import MeshMetrics
+from worker.pipeline.types import IntArray, MeshData, PointCloud
+
+MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
+METRICS = tuple(f.name for f in fields(MeshMetrics))
+#: True where a larger value is better
+HIGHER_IS_BETTER = {
+    "normal_consistency": True,
+    "f_score_002": True,
+    "f_score_005": True,
+    "edge_f_score": True,
+}
+
+
+def load_mesh(path: Path) -> MeshData:
+    """Any mesh file trimesh reads (scenes are concatenated in their world frame)."""
+    import trimesh
+
+    loaded: Any = trimesh.load(path, force="mesh", process=False)
+    if not hasattr(loaded, "faces") or len(loaded.faces) == 0:
+        raise ValueError(f"{path} holds no triangles")
+    return MeshData(np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64))
+
+
+def find_meshes(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise ValueError(f"{folder} is not a directory")
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+
+
+def read_part_labels(path: Path) -> tuple[np.ndarray, IntArray]:
+    """A labelled PLY: points (n,3) and one integer label per distinct vertex colour."""
+    import trimesh
+
+    pc: Any = trimesh.load(path, process=False)
+    colors = np.asarray(pc.colors)[:, :3] if getattr(pc, "colors", None) is not None else None
+    if colors is None or len(colors) != len(pc.vertices):
+        raise ValueError(f"{path} has no per-vertex colours")
+    _, labels = np.unique(colors, axis=0, return_inverse=True)
+    return np.asarray(pc.vertices, np.float64), labels.reshape(-1).astype(np.int64)
+
+
+def segmentation_iou(
+    prompt: np.ndarray, predicted: IntArray, gt_points: np.ndarray, gt_labels: IntArray
+) -> dict[str, float]:
+    """Mean best-match IoU both ways, on the labelled points (predicted labels carried over
+    from the prompt by nearest neighbour): per GT part the best segment, per segment the best
+    GT part."""
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(prompt).query(gt_points)
+    pred = predicted[nn]
+    gts, segs = np.unique(gt_labels), np.unique(pred)
+    inter = np.zeros((len(gts), len(segs)))
+    np.add.at(inter, (np.searchsorted(gts, gt_labels), np.searchsorted(segs, pred)), 1)
+    area_g = inter.sum(axis=1, keepdims=True)
+    area_s = inter.sum(axis=0, keepdims=True)
+    iou = inter / (area_g + area_s - inter)
+    return {
+        "iou_gt_to_pred": float(iou.max(axis=1).mean()),
+        "iou_pred_to_gt": float(iou.max(axis=0).mean()),
+        "gt_parts": float(len(gts)),
+        "segments": float(len(segs)),
+    }
+
+
+@dataclass
+class ObjectReport:
+    name: str
+    faces_gt: int
+    meshrag: dict[str, float]
+    baseline: dict[str, float]
+    ablation: dict[str, dict[str, float]]
+    seconds: dict[str, float]
+    baseline_seconds: float
+    parts: int
+    generator_calls: int
+    segmentation: dict[str, float] | None = None
+    retrieve_ms_per_part: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return self.__dict__.copy()
+
+
+@dataclass
+class EvalReport:
+    objects: list[ObjectReport]
+    sweep: dict[int, float] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def mean(self, which: str, metric: str) -> float:
+        values = [getattr(o, which)[metric] for o in self.objects]
+        values = [v for v in values if v == v]  # nan-free
+        return float(np.mean(values)) if values else float("nan")
+
+    def summary(self) -> dict[str, Any]:
+        objs = self.objects
+        per_object_s = [sum(o.seconds.values()) for o in objs]
+        return {
+            "objects": len(objs),
+            "meshrag": {m: self.mean("meshrag", m) for m in METRICS},
+            "baseline": {m: self.mean("baseline", m) for m in METRICS},
+            "ablation": {
+                stage: {m: float(np.nanmean([o.ablation[stage][m] for o in objs])) for m in METRICS}
+                for stage in ("unaligned", "coarse", "icp")
+            }
+            if objs
+            else {},
+            "median_seconds_per_object": statistics.median(per_object_s) if objs else 0.0,
+            "median_segment_seconds": statistics.median(o.seconds["segment"] for o in objs)
+            if objs
+            else 0.0,
+            "median_retrieve_ms_per_part": statistics.median(o.retrieve_ms_per_part for o in objs)
+            if objs
+            else 0.0,
+            "median_faces": statistics.median(o.meshrag["faces"] for o in objs) if objs else 0,
+            "median_baseline_seconds": statistics.median(o.baseline_seconds for o in objs)
+            if objs
+            else 0.0,
+            "segmentation": {
+                k: float(np.mean([o.segmentation[k] for o in objs if o.segmentation]))
+                for k in ("iou_gt_to_pred", "iou_pred_to_gt")
+            }
+            if any(o.segmentation for o in objs)
+            else None,
+            "batch_sweep_seconds": self.sweep,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "settings": self.settings,
+                "summary": self.summary(),
+                "objects": [o.as_dict() for o in self.objects],
+            },
+            indent=2,
+            default=float,
+        )
+
+    def to_markdown(self) -> str:
+        s = self.summary()
+        lines = [
+            "| method | " + " | ".join(METRICS) + " | seconds |",
+            "|---" * (len(METRICS) + 2) + "|",
+        ]
+
+        def row(name: str, values: dict[str, float], seconds: float) -> str:
+            cells = [f"{values[m]:.0f}" if m == "faces" else f"{values[m]:.4f}" for m in METRICS]
+            return f"| {name} | " + " | ".join(cells) + f" | {seconds:.2f} |"
+
+        lines.append(row("generator alone (whole)", s["baseline"], s["median_baseline_seconds"]))
+        lines.append(row("Mesh RAG", s["meshrag"], s["median_seconds_per_object"]))
+        lines += [
+            "",
+            "Stage ablation (mean over objects):",
+            "",
+            "| stage | " + " | ".join(METRICS) + " |",
+            "|---" * (len(METRICS) + 1) + "|",
+        ]
+        for stage, values in s["ablation"].items():
+            cells = [f"{values[m]:.0f}" if m == "faces" else f"{values[m]:.4f}" for m in METRICS]
+            lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+        lines += [
+            "",
+            f"median seconds per object {s['median_seconds_per_object']:.2f}; "
+            f"segmentation {s['median_segment_seconds']:.2f} s; retrieval "
+            f"{s['median_retrieve_ms_per_part']:.2f} ms per part; median faces "
+            f"{s['median_faces']:.0f}",
+        ]
+        if s["segmentation"]:
+            lines.append(
+                f"segmentation IoU vs part labels: GT→pred "
+                f"{s['segmentation']['iou_gt_to_pred']:.3f}, pred→GT "
+                f"{s['segmentation']['iou_pred_to_gt']:.3f}"
+            )
+        if self.sweep:
+            lines += ["", "| batch size | generation seconds |", "|---|---|"]
+            lines += [f"| {b} | {t:.3f} |" for b, t in self.sweep.items()]
+        lines += [
+            "",
+            "| object | parts | faces | F@0.02 | CD-L1 | NC | base F@0.02 | seconds |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for o in self.objects:
+            lines.append(
+                f"| {o.name} | {o.parts} | {o.meshrag['faces']:.0f} | "
+                f"{o.meshrag['f_score_002']:.3f} | {o.meshrag['cd_l1']:.4f} | "
+                f"{o.meshrag['normal_consistency']:.3f} | "
+                f"{o.baseline['f_score_002']:.3f} | {sum(o.seconds.values()):.2f} |"
+            )
+        return "\n".join(lines) + "\n"
+
+
+def _score(placed: Sequence[MeshData], gt: MeshData, samples: int, seed: int) -> dict[str, float]:
+    from worker.pipeline.metrics import evaluate
+
+    if not placed:
+        return {m: float("nan") for m in METRICS} | {"faces": 0.0}
+    merged = MeshData(
+        np.vstack([m.vertices for m in placed]),
+        np.vstack(
+            [
+                m.faces + off
+                for m, off in zip(
+                    placed, np.cumsum([0] + [len(m.vertices) for m in placed[:-1]]), strict=True
+                )
+            ]
+        ),
+    )
+    return {
+        k: float(v) for k, v in evaluate(merged, gt, samples=samples, seed=seed).as_dict().items()
+    }
+
+
+def evaluate_object(
+    path: Path,
+    *,
+    points: int = 8192,
+    seed: int = 0,
+    segmenter: str = "convex",
+    generator: str = "hull",
+    batch_size: int = 8,
+    samples: int = 30_000,
+    labels_dir: Path | None = None,
+) -> ObjectReport:
+    from worker.pipeline.assemble import place
+    from worker.pipeline.retrieve import sample_mesh
+    from worker.pipeline.run import run_pipeline
+
+    gt = load_mesh(path)
+    pts, nrm = sample_mesh(gt, points, np.random.default_rng(seed))
+    cloud = PointCloud(pts, nrm)
+
+    result = run_pipeline(
+        cloud, segmenter=segmenter, generator=generator, batch_size=batch_size, seed=seed
+    )
+    t0 = time.perf_counter()
+    from worker.pipeline.assemble import export_scene
+
+    export_scene(result.placed, "glb")  # assembly counts in the method's seconds
+    seconds = {**result.seconds, "assemble": time.perf_counter() - t0}
+    ok = [i for i, m in enumerate(result.meshes) if m is not None]
+    meshes = [result.meshes[i] for i in ok]
+    poses = [result.poses[i] for i in ok]
+    ablation = {
+        "unaligned": _score(meshes, gt, samples, seed),  # type: ignore[arg-type]
+        "coarse": _score(
+            [place(m, p.coarse) for m, p in zip(meshes, poses, strict=True)],  # type: ignore[arg-type, union-attr]
+            gt,
+            samples,
+            seed,
+        ),
+    }
+    ablation["icp"] = _score(result.placed, gt, samples, seed)
+
+    base = run_pipeline(
+        cloud, segmenter="whole", generator=generator, batch_size=batch_size, seed=seed
+    )
+    seg = None
+    if labels_dir is not None and (labels_dir / f"{path.stem}.ply").exists():
+        gt_pts, gt_lab = read_part_labels(labels_dir / f"{path.stem}.ply")
+        seg = segmentation_iou(cloud.points, result.labels, gt_pts, gt_lab)
+    n_retrieved = max(1, len(ok))
+    return ObjectReport(
+        name=path.stem,
+        faces_gt=gt.n_faces,
+        meshrag=ablation["icp"],
+        baseline=_score(base.placed, gt, samples, seed),
+        ablation=ablation,
+        seconds=seconds,
+        baseline_seconds=sum(base.seconds.values()),
+        parts=len(result.parts),
+        generator_calls=result.generator_calls,
+        segmentation=seg,
+        retrieve_ms_per_part=1000 * seconds["retrieve"] / n_retrieved,
+    )
+
+
+def batch_sweep(
+    paths: Iterable[Path],
+    sizes: Sequence[int] = (1, 2, 4, 8, 16),
+    *,
+    points: int = 8192,
+    seed: int = 0,
+    segmenter: str = "convex",
+    generator: str = "hull",
+) -> dict[int, float]:
+    """Generation seconds for all parts of all objects at each batch size (same parts)."""
+    from worker.pipeline.retrieve import sample_mesh
+    from worker.pipeline.run import generate_parts, segment_cloud
+
+    parts = []
+    for path in paths:
+        gt = load_mesh(path)
+        pts, nrm = sample_mesh(gt, points, np.random.default_rng(seed))
+        parts += segment_cloud(PointCloud(pts, nrm), segmenter, None, seed)[1]
+    out: dict[int, float] = {}
+    for size in sizes:
+        t0 = time.perf_counter()
+        generate_parts(parts, generator, None, size, seed)
+        out[int(size)] = time.perf_counter() - t0
+    return out
+
+
+def plot_sweep(sweep: dict[int, float], out: Path, title: str = "") -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise RuntimeError("the sweep plot needs matplotlib: pip install 'meshrag[eval]'") from exc
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    sizes = sorted(sweep)
+    ax.plot(sizes, [sweep[s] for s in sizes], marker="o")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(sizes, [str(s) for s in sizes])
+    ax.set_xlabel("batch size (parts per generator call)")
+    ax.set_ylabel("generation seconds (all parts)")
+    ax.set_title(title or "generation time vs batch size")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
