@@ -236,13 +236,25 @@ def get_job(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> Job:
     return job
 
 
-def start_stage(session: Session, job_id: uuid.UUID, stage: str, progress: float = 0.0) -> bool:
-    """Mark the job running in ``stage``; False if it already finished (do no more work)."""
+def start_stage(
+    session: Session,
+    job_id: uuid.UUID,
+    stage: str,
+    progress: float = 0.0,
+    *,
+    new_attempt: bool = False,
+) -> bool:
+    """Mark the job running in ``stage``; False if it already finished (do no more work).
+
+    ``new_attempt`` counts one more delivery of the job's first task (a redelivery after a
+    lost worker counts again)."""
     now = utcnow()
+    extra = {"attempts": Job.attempts + 1} if new_attempt else {}
     res = session.execute(
         update(Job)
         .where(Job.id == job_id, Job.status.not_in(FINISHED))
         .values(
+            **extra,
             status=JobState.running.value,
             stage=stage,
             progress=progress,

@@ -307,8 +307,10 @@ def batch_sweep(
     seed: int = 0,
     segmenter: str = "convex",
     generator: str = "hull",
+    repeats: int = 3,
 ) -> dict[int, float]:
-    """Generation seconds for all parts of all objects at each batch size (same parts)."""
+    """Generation seconds for all parts of all objects at each batch size (same parts),
+    the median of ``repeats`` interleaved rounds."""
     from worker.pipeline.retrieve import sample_mesh
     from worker.pipeline.run import generate_parts, segment_cloud
 
@@ -317,12 +319,15 @@ def batch_sweep(
         gt = load_mesh(path)
         pts, nrm = sample_mesh(gt, points, np.random.default_rng(seed))
         parts += segment_cloud(PointCloud(pts, nrm), segmenter, None, seed)[1]
-    out: dict[int, float] = {}
-    for size in sizes:
-        t0 = time.perf_counter()
-        generate_parts(parts, generator, None, size, seed)
-        out[int(size)] = time.perf_counter() - t0
-    return out
+    # sizes interleaved over `repeats` rounds, median per size: a shared machine's noise
+    # then hits every size alike instead of whichever ran during a busy moment
+    times: dict[int, list[float]] = {int(s): [] for s in sizes}
+    for _ in range(repeats):
+        for size in sizes:
+            t0 = time.perf_counter()
+            generate_parts(parts, generator, None, size, seed)
+            times[int(size)].append(time.perf_counter() - t0)
+    return {size: statistics.median(ts) for size, ts in times.items()}
 
 
 def plot_sweep(sweep: dict[int, float], out: Path, title: str = "") -> None:

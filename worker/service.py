@@ -108,7 +108,7 @@ def plan(
         if JobState(job.status).finished:
             return []
         request = _request(job.request)
-        if not repo.start_stage(s, job_id, Stage.load, 0.0):
+        if not repo.start_stage(s, job_id, Stage.load, 0.0, new_attempt=True):
             return []
     if on_progress is not None:
         on_progress(Stage.load, 0.0)

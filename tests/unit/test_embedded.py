@@ -39,6 +39,8 @@ def test_chair_becomes_version_1_then_2_with_parent(
     assert r1.parts > 1
     assert r1.faces <= 800 * r1.parts
     assert set(r1.stage_seconds) >= {"load", "segment", "generate", "retrieve", "assemble"}
+    assert st.attempts == 1
+    assert set(st.task_seconds) == {"plan", "generate", "finalize"}
 
     glb = client.rt.blobs.get(r1.mesh)
     scene = trimesh.load(io.BytesIO(glb), file_type="glb")
