@@ -10,7 +10,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from schemas.errors import MeshragError
+from schemas.errors import InvalidRequest, MeshragError
 from schemas.jobs import JobState, JobStatus, Stage
 from worker.config import Settings
 
@@ -235,6 +235,18 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json_option(text: str | None, flag: str) -> dict[str, Any] | None:
+    if not text:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidRequest(f"{flag} must be a JSON object: {exc}") from None
+    if not isinstance(value, dict):
+        raise InvalidRequest(f"{flag} must be a JSON object, got {type(value).__name__}")
+    return value
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -251,6 +263,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not paths:
         print(f"meshrag: no meshes in {folder}", file=sys.stderr)
         return 2
+    from worker.pipeline.generate import GENERATORS
+    from worker.pipeline.segment import SEGMENTERS
+
+    seg_config = _json_option(args.segmenter_config, "--segmenter-config")
+    gen_config = _json_option(args.generator_config, "--generator-config")
+    SEGMENTERS.get(args.segmenter).parse_config(seg_config)  # refuse a bad name/config now
+    GENERATORS.get(args.generator).parse_config(gen_config)
     labels = Path(args.labels) if args.labels else folder.parent / "part-labels"
     report = EvalReport(
         objects=[],
@@ -259,7 +278,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             "points": args.points,
             "seed": args.seed,
             "segmenter": args.segmenter,
+            "segmenter_config": seg_config,
             "generator": args.generator,
+            "generator_config": gen_config,
             "batch_size": args.batch_size,
             "samples": args.samples,
         },
@@ -276,6 +297,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                     batch_size=args.batch_size,
                     samples=args.samples,
                     labels_dir=labels if labels.is_dir() else None,
+                    segmenter_config=seg_config,
+                    generator_config=gen_config,
                 )
             )
         except (ValueError, MeshragError) as exc:
@@ -384,6 +407,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--segmenter", default="convex")
     p.add_argument("--generator", default="hull")
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--segmenter-config", help="JSON, e.g. '{\"max_parts\": 32}'")
+    p.add_argument("--generator-config", help="JSON, e.g. '{\"face_budget\": 400}'")
     p.add_argument("--sweep", default="1,2,4,8,16", help="batch sizes to time ('' to skip)")
     p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
     p.add_argument("--quiet", action="store_true")

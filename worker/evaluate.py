@@ -245,6 +245,8 @@ def evaluate_object(
     batch_size: int = 8,
     samples: int = 30_000,
     labels_dir: Path | None = None,
+    segmenter_config: dict[str, Any] | None = None,
+    generator_config: dict[str, Any] | None = None,
 ) -> ObjectReport:
     from worker.pipeline.assemble import place
     from worker.pipeline.retrieve import sample_mesh
@@ -255,7 +257,13 @@ def evaluate_object(
     cloud = PointCloud(pts, nrm)
 
     result = run_pipeline(
-        cloud, segmenter=segmenter, generator=generator, batch_size=batch_size, seed=seed
+        cloud,
+        segmenter=segmenter,
+        segmenter_config=segmenter_config,
+        generator=generator,
+        generator_config=generator_config,
+        batch_size=batch_size,
+        seed=seed,
     )
     t0 = time.perf_counter()
     from worker.pipeline.assemble import export_scene
@@ -277,7 +285,12 @@ def evaluate_object(
     ablation["icp"] = _score(result.placed, gt, samples, seed)
 
     base = run_pipeline(
-        cloud, segmenter="whole", generator=generator, batch_size=batch_size, seed=seed
+        cloud,
+        segmenter="whole",
+        generator=generator,
+        generator_config=generator_config,
+        batch_size=batch_size,
+        seed=seed,
     )
     seg = None
     if labels_dir is not None and (labels_dir / f"{path.stem}.ply").exists():

@@ -106,3 +106,21 @@ def test_eval_of_an_empty_folder_says_so(
 ) -> None:
     assert main(["eval", str(tmp_path), "--quiet"]) == 2
     assert "no meshes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--segmenter-config", "{not json"], "--segmenter-config must be a JSON object"),
+        (["--generator-config", "[1, 2]"], "--generator-config must be a JSON object"),
+        (["--generator-config", '{"face_budget": -3}'], "face_budget"),
+        (["--segmenter", "nope"], "unknown segmenter 'nope'"),
+    ],
+)
+def test_eval_refuses_bad_options_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], needle: str
+) -> None:
+    m = table(0)
+    trimesh.Trimesh(m.vertices, m.faces, process=False).export(tmp_path / "t.obj")
+    assert main(["eval", str(tmp_path), "--quiet", "--sweep", "", *args]) == 2
+    assert needle in capsys.readouterr().err
