@@ -14,6 +14,7 @@ a coarse step that is already exact is never made worse.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -77,12 +78,16 @@ def sample_mesh(mesh: MeshData, n: int, rng: np.random.Generator) -> tuple[Float
 
 
 def plane_residuals(
-    source: FloatArray, target: FloatArray, target_normals: FloatArray
+    source: FloatArray, target: FloatArray, target_normals: FloatArray, tree: Any = None
 ) -> FloatArray:
-    """|(s − t_nn) · n_nn| for each source point against its nearest target point: (m,)."""
-    from scipy.spatial import cKDTree
+    """|(s − t_nn) · n_nn| for each source point against its nearest target point: (m,).
 
-    _, idx = cKDTree(target).query(source, k=1)
+    ``tree`` is a scipy cKDTree over ``target`` when the caller already has one."""
+    if tree is None:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(target)
+    _, idx = tree.query(source, k=1)
     return np.abs(np.einsum("ij,ij->i", source - target[idx], target_normals[idx]))
 
 
@@ -138,7 +143,7 @@ def retrieve_pose(
     mesh: MeshData,
     part: PointCloud,
     *,
-    samples: int = 1024,
+    samples: int = 512,
     seed: int = 0,
     max_distance: float = 0.1,
     max_iterations: int = 30,
@@ -166,10 +171,12 @@ def retrieve_pose(
         max(max_distance * diag, _EPS),
         max_iterations,
     )
-    before = float(np.median(plane_residuals(placed, part.points, part.normals)))
-    after = float(
-        np.median(plane_residuals(apply_transform(placed, t_icp), part.points, part.normals))
-    )
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(part.points)
+    before = float(np.median(plane_residuals(placed, part.points, part.normals, tree)))
+    moved = apply_transform(placed, t_icp)
+    after = float(np.median(plane_residuals(moved, part.points, part.normals, tree)))
     keep = after < before
     final_icp = t_icp if keep else np.eye(4)
     return Pose(

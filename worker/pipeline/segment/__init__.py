@@ -141,3 +141,63 @@ SEGMENTERS.register(
         "with a geometric decoder: nested convex regions scored by crease-bounded boundaries",
     )
 )
+
+
+# -- P3-SAM (GPU) ---------------------------------------------------------------------------
+# Its implementation imports torch; this config and spec stay light.
+
+import os  # noqa: E402
+import pathlib  # noqa: E402
+from typing import Literal  # noqa: E402
+
+
+def _p3sam_weights() -> pathlib.Path | None:
+    value = os.environ.get("MESHRAG_P3SAM_WEIGHTS", "").strip()
+    return pathlib.Path(value) if value else None
+
+
+def _p3sam_algorithm1() -> Algorithm1Config:
+    # Upstream's automatic mode prompts 400 FPS points (demo/auto_mask.py).
+    return Algorithm1Config(work_points=8192, n_prompts=400)
+
+
+class P3SamConfig(BaseModel):
+    """P3-SAM's network (Sonata features, mask and IoU heads) as the decoder of Algorithm 1
+    (see ``p3sam.py``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    weights: pathlib.Path | None = Field(
+        default_factory=_p3sam_weights,
+        description="local checkpoint file or directory; default $MESHRAG_P3SAM_WEIGHTS; "
+        "never downloaded",
+    )
+    device: Literal["cuda", "cpu"] = "cuda"
+    point_count: int = Field(
+        default=100_000,
+        ge=128,
+        le=1_000_000,
+        description="points the network sees (seeded resampling, as upstream's 100k)",
+    )
+    prompt_batch: int = Field(
+        default=32, ge=1, le=1024, description="prompts per decoder call (upstream 32)"
+    )
+    algorithm1: Algorithm1Config = Field(default_factory=_p3sam_algorithm1)
+
+
+SEGMENTERS.register(
+    PluginSpec(
+        name="p3sam",
+        config=P3SamConfig,
+        needs=PluginNeeds(
+            device="gpu",
+            normals=True,
+            points=100_000,
+            normalization="aabb_center_max_half_extent",
+            batch_size=32,
+        ),
+        target="worker.pipeline.segment.p3sam:P3SamSegmenter",
+        summary="P3-SAM's automatic segmentation (Algorithm 1) with its network as the decoder: "
+        "Sonata point features, three masks and IoU scores per prompt point",
+    )
+)
