@@ -282,7 +282,7 @@ def automatic_labels(
     return absorb_fragments(labels, points, config.min_part_points)
 
 
-def _outward_normals(cloud: PointCloud) -> FloatArray:
+def outward_normals(cloud: PointCloud) -> FloatArray:
     """The cloud's unit normals, or estimated outward ones when it has none (or broken ones)."""
     if cloud.normals is not None:
         length = np.linalg.norm(cloud.normals, axis=1)
@@ -310,7 +310,7 @@ class Algorithm1Segmenter:
         points = np.asarray(cloud.points, dtype=np.float64)
         if n < 2 * cfg.min_part_points or np.ptp(points, axis=0).max() <= 0.0:
             return np.zeros(n, dtype=np.int64)
-        normals = _outward_normals(cloud)
+        normals = outward_normals(cloud)
         unit = normalize_points(points)
 
         work_idx = farthest_point_indices(unit, cfg.work_points, seed)

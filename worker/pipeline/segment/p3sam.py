@@ -16,9 +16,10 @@ What upstream does (Tencent-Hunyuan/Hunyuan3D-Part, read, not copied):
   the stage-1 logits and a max-pooled global feature (256), and an IoU head (3 scores,
   sigmoid). Checkpoints: ``p3sam.safetensors`` or a torch file with ``state_dict``; keys may
   carry a ``dit.`` prefix. Sonata itself comes from Pointcept's ``sonata`` package
-  (facebookresearch/sonata ``sonata/model.py``: ``PointTransformerV3``; its
-  ``transform.default()`` recentres z, grid-samples at 0.02 with an inverse map and feeds
-  coord+colour+normal, 9 channels).
+  (facebookresearch/sonata ``sonata/model.py``: ``PointTransformerV3`` and ``load``, which
+  builds it from the config stored in ``sonata.pth``). Its ``transform.default()`` recentres
+  z, grid-samples with an inverse map and feeds coord+colour+normal (9 channels); that is
+  read from code quoting it, not from ``sonata/transform.py`` itself.
 
 This module never downloads anything: weights come from ``P3SamConfig.weights`` (or
 ``$MESHRAG_P3SAM_WEIGHTS``). An upstream checkpoint needs the ``sonata`` package (and its
@@ -44,7 +45,7 @@ from torch import nn
 
 from worker.pipeline.generate.autoregressive import Checkpoint, ModelUnavailable, read_checkpoint
 from worker.pipeline.segment import P3SamConfig
-from worker.pipeline.segment.algorithm1 import Algorithm1Segmenter, _outward_normals
+from worker.pipeline.segment.algorithm1 import Algorithm1Segmenter, outward_normals
 from worker.pipeline.segment.algorithm1 import normalize_points as algorithm1_normalize
 from worker.pipeline.types import FloatArray, IntArray, PointCloud
 
@@ -83,6 +84,19 @@ SONATA_CONFIG: dict[str, Any] = {
     "enc_mode": True,
 }
 SONATA_CHANNELS = 1232
+
+
+def sonata_config() -> dict[str, Any]:
+    """:data:`SONATA_CONFIG`, without flash attention where flash-attn is not installed (as
+    Sonata's README advises: ``enable_flash=False`` with 1024-point patches)."""
+    config = dict(SONATA_CONFIG)
+    try:
+        import flash_attn  # noqa: F401
+    except ImportError:
+        config["enable_flash"] = False
+    return config
+
+
 FEATURE_CHANNELS = 512
 
 
@@ -216,7 +230,7 @@ class UpstreamP3Sam(P3SamHeads):
 
     def features(self, points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         """points, normals (n,3) -> (n,515): 512 learned channels, then xyz."""
-        device = self.mlp[0].weight.device
+        device = next(self.mlp.parameters()).device
         coord = points.detach().cpu().numpy().astype(np.float32)
         data = self.transform(
             {
@@ -229,7 +243,7 @@ class UpstreamP3Sam(P3SamHeads):
         data = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in data.items()}
         point = self.sonata(data)
         # Unpool every stage back to the voxels and concatenate: 48+96+192+384+512 channels.
-        while "pooling_parent" in point.keys():
+        while "pooling_parent" in point:  # a Point is a dict
             parent = point.pop("pooling_parent")
             inverse = point.pop("pooling_inverse")
             parent.feat = torch.cat([parent.feat, point.feat[inverse]], dim=-1)
@@ -275,11 +289,21 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def _load_strict(network: nn.Module, state: dict[str, torch.Tensor], path: Path) -> None:
+def _load_state(
+    network: nn.Module, state: dict[str, torch.Tensor], path: Path, *, strict: bool = True
+) -> None:
+    """Load ``state``; a missing parameter or a shape mismatch is a :class:`ModelUnavailable`
+    (upstream only prints those and runs on with random weights). ``strict=False`` still
+    tolerates extra keys, which upstream checkpoints may carry."""
     try:
-        network.load_state_dict(state, strict=True)
+        result = network.load_state_dict(state, strict=strict)
     except RuntimeError as exc:
         raise ModelUnavailable(f"p3sam: checkpoint {path} does not fit: {exc}") from exc
+    if result.missing_keys:
+        shown = ", ".join(result.missing_keys[:8])
+        raise ModelUnavailable(
+            f"p3sam: checkpoint {path} lacks {len(result.missing_keys)} parameters ({shown}...)"
+        )
 
 
 def _project_network(checkpoint: Checkpoint) -> nn.Module:
@@ -290,7 +314,7 @@ def _project_network(checkpoint: Checkpoint) -> nn.Module:
             f"{sorted(NETWORKS) or 'none'}"
         )
     network = NETWORKS[name](**dict(checkpoint.extra.get("arguments") or {}))
-    _load_strict(network, checkpoint.state, checkpoint.path)
+    _load_state(network, checkpoint.state, checkpoint.path)
     return network
 
 
@@ -302,16 +326,16 @@ def _upstream_network(checkpoint: Checkpoint) -> nn.Module:
             f"{CHECKPOINT_FORMAT!r}) nor an upstream one (no {UPSTREAM_KEY!r})"
         )
     try:
-        import sonata  # type: ignore[import-not-found]
+        import sonata
     except ImportError:
         raise ModelUnavailable(
             f"p3sam: {checkpoint.path} is an upstream P3-SAM checkpoint; its Sonata backbone "
             "needs the 'sonata' package (github.com/facebookresearch/sonata, with spconv, "
             "torch-scatter and flash-attn) installed on this worker"
         ) from None
-    backbone = sonata.model.PointTransformerV3(**SONATA_CONFIG)
+    backbone = sonata.model.PointTransformerV3(**sonata_config())
     network = UpstreamP3Sam(backbone, sonata.transform.default())
-    _load_strict(network, state, checkpoint.path)
+    _load_state(network, state, checkpoint.path, strict=False)
     return network
 
 
@@ -411,7 +435,7 @@ class P3SamSegmenter(Algorithm1Segmenter):
         """Labels : (n,) int64 in 0..k-1, every label used, label 0 the largest part."""
         if len(cloud) == 0:
             return np.zeros(0, dtype=np.int64)
-        normals = _outward_normals(cloud)
+        normals = outward_normals(cloud)
         points = np.asarray(cloud.points, dtype=np.float64)
         # Algorithm 1 hands the decoder its work points in its unit frame: give the network
         # the whole cloud in that same frame.
