@@ -603,10 +603,13 @@ def read_checkpoint(path: Path) -> Checkpoint:
     return Checkpoint(file, {k: v for k, v in raw.items() if isinstance(v, torch.Tensor)})
 
 
-def resolve_weights(path: Path | None, *, plugin: str, env_var: str) -> Path:
-    """The configured weights path, or a :class:`ModelUnavailable` naming what to set."""
+def resolve_weights(
+    path: Path | None, *, plugin: str, env_var: str, kind: str = "generator"
+) -> Path:
+    """The configured weights path, or a :class:`ModelUnavailable` naming what to set
+    (``kind``: whose config holds the field, generator or segmenter)."""
     hint = (
-        f"set the generator config field 'weights' or the environment variable {env_var} "
+        f"set the {kind} config field 'weights' or the environment variable {env_var} "
         "to a local checkpoint file or directory (weights are never downloaded)"
     )
     if path is None:
@@ -617,11 +620,12 @@ def resolve_weights(path: Path | None, *, plugin: str, env_var: str) -> Path:
     return path
 
 
-def resolve_device(device: str) -> torch.device:
+def resolve_device(device: str, *, plugin: str = "", kind: str = "generator") -> torch.device:
     if device == "cuda" and not torch.cuda.is_available():
         raise ModelUnavailable(
-            "device 'cuda' was requested but CUDA is not available to torch; "
-            "set the generator config field device: cpu (slow) or run on a GPU worker"
+            f"{plugin + ': ' if plugin else ''}device 'cuda' was requested but CUDA is not "
+            f"available to torch; set the {kind} config field device: cpu (slow) or run on "
+            "a GPU worker"
         )
     return torch.device(device)
 

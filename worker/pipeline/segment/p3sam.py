@@ -43,7 +43,13 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from torch import nn
 
-from worker.pipeline.generate.autoregressive import Checkpoint, ModelUnavailable, read_checkpoint
+from worker.pipeline.generate.autoregressive import (
+    Checkpoint,
+    ModelUnavailable,
+    read_checkpoint,
+    resolve_device,
+    resolve_weights,
+)
 from worker.pipeline.segment import P3SamConfig
 from worker.pipeline.segment.algorithm1 import Algorithm1Segmenter, outward_normals
 from worker.pipeline.segment.algorithm1 import normalize_points as algorithm1_normalize
@@ -266,29 +272,6 @@ def save_checkpoint(network: nn.Module, name: str, arguments: dict[str, Any], pa
     torch.save({**payload, "state_dict": state}, path)
 
 
-def resolve_weights(path: Path | None) -> Path:
-    """The configured weights path, or a :class:`ModelUnavailable` naming what to set."""
-    hint = (
-        f"set the segmenter config field 'weights' or the environment variable {ENV_VAR} "
-        "to a local P3-SAM checkpoint file or directory (weights are never downloaded)"
-    )
-    if path is None:
-        raise ModelUnavailable(f"p3sam: no weights configured; {hint}")
-    path = path.expanduser()
-    if not path.exists():
-        raise ModelUnavailable(f"p3sam: weights path {path} does not exist; {hint}")
-    return path
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ModelUnavailable(
-            "p3sam: device 'cuda' was requested but CUDA is not available to torch; "
-            "set the segmenter config field device: cpu (slow) or run on a GPU worker"
-        )
-    return torch.device(device)
-
-
 def _load_state(
     network: nn.Module, state: dict[str, torch.Tensor], path: Path, *, strict: bool = True
 ) -> None:
@@ -343,8 +326,8 @@ def load_model(config: P3SamConfig) -> P3SamNetwork:
     """The network from ``config.weights`` (or ``$MESHRAG_P3SAM_WEIGHTS``), in eval mode on
     ``config.device``. Torch files load with ``weights_only=True``; ``.safetensors`` needs the
     safetensors package. Nothing is downloaded."""
-    path = resolve_weights(config.weights)
-    device = resolve_device(config.device)
+    path = resolve_weights(config.weights, plugin="p3sam", env_var=ENV_VAR, kind="segmenter")
+    device = resolve_device(config.device, plugin="p3sam", kind="segmenter")
     checkpoint = read_checkpoint(path)
     if checkpoint.extra.get("format") == CHECKPOINT_FORMAT:
         network = _project_network(checkpoint)
@@ -371,7 +354,7 @@ class P3SamDecoder:
 
     def __init__(self, config: P3SamConfig, network: P3SamNetwork | None = None) -> None:
         self.config = config
-        self.device = resolve_device(config.device)
+        self.device = resolve_device(config.device, plugin="p3sam", kind="segmenter")
         self.network: P3SamNetwork = network if network is not None else load_model(config)
         self.seed = 0
         self._cloud: tuple[FloatArray, FloatArray] | None = None
