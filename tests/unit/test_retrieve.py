@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import trimesh
@@ -114,6 +116,38 @@ def test_rotation_is_fixed_by_icp_from_surface_samples(seed: int, degrees: float
     assert pose.icp_kept
     assert final_cd < 0.01, (coarse_cd, final_cd)
     assert final_cd < coarse_cd
+
+
+def test_icp_that_slides_a_flat_part_along_its_plane_is_rejected(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Point-to-plane ICP can drift along a slab's plane at no residual cost (seen on a bed
+    frame in the shared meshes). With the coarse step 4 mm off the plane, a move that fixes
+    the offset but also slides the slab lowers the median plane residual just as the honest
+    fix does; only the guard's point distance tells them apart."""
+    import worker.pipeline.retrieve as retrieve
+
+    slab = trimesh.creation.box(extents=(1.0, 1.0, 0.05))
+    mesh = MeshData(np.asarray(slab.vertices, float), np.asarray(slab.faces, np.int64))
+    pts, nrm = sample_mesh(mesh, 20000, np.random.default_rng(0))
+    off = np.eye(4)
+    off[2, 3] = 0.004
+    monkeypatch.setattr(retrieve, "coarse_transform", lambda target, source: off)
+
+    def icp_returning(t: np.ndarray) -> Any:
+        return lambda *args, **kwargs: (t, 1.0, 0.0)
+
+    honest = np.eye(4)
+    honest[2, 3] = -0.004
+    drift = honest.copy()
+    drift[0, 3] = 0.35  # and along the plane
+    monkeypatch.setattr(retrieve, "icp_point_to_plane", icp_returning(honest))
+    assert retrieve_pose(mesh, PointCloud(pts, nrm)).icp_kept
+    monkeypatch.setattr(retrieve, "icp_point_to_plane", icp_returning(drift))
+    pose = retrieve_pose(mesh, PointCloud(pts, nrm))
+    assert pose.residual_coarse > 0.003  # the plane residual alone would take the drift
+    assert not pose.icp_kept
+    np.testing.assert_allclose(pose.final, off)
 
 
 def test_retrieval_needs_normals() -> None:

@@ -77,20 +77,6 @@ def sample_mesh(mesh: MeshData, n: int, rng: np.random.Generator) -> tuple[Float
     return pts, nrm
 
 
-def plane_residuals(
-    source: FloatArray, target: FloatArray, target_normals: FloatArray, tree: Any = None
-) -> FloatArray:
-    """|(s − t_nn) · n_nn| for each source point against its nearest target point: (m,).
-
-    ``tree`` is a scipy cKDTree over ``target`` when the caller already has one."""
-    if tree is None:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(target)
-    _, idx = tree.query(source, k=1)
-    return np.abs(np.einsum("ij,ij->i", source - target[idx], target_normals[idx]))
-
-
 def icp_point_to_plane(
     source: FloatArray,
     source_normals: FloatArray,
@@ -123,6 +109,18 @@ def icp_point_to_plane(
         np.round(np.asarray(result.transformation), 10), dtype=np.float64
     )
     return transform, round(float(result.fitness), 10), round(float(result.inlier_rmse), 10)
+
+
+def _fit(placed: FloatArray, part: PointCloud, tree: Any) -> tuple[float, float]:
+    """(median point-to-plane residual of the placed samples, symmetric mean nearest-point
+    distance between them and the part's points). placed : (m,3); tree over part.points."""
+    from scipy.spatial import cKDTree
+
+    assert part.normals is not None
+    d_to_part, idx = tree.query(placed, k=1)
+    plane = np.abs(np.einsum("ij,ij->i", placed - part.points[idx], part.normals[idx]))
+    d_to_placed, _ = cKDTree(placed).query(part.points, k=1)
+    return float(np.median(plane)), 0.5 * float(d_to_part.mean() + d_to_placed.mean())
 
 
 @dataclass(frozen=True)
@@ -174,10 +172,11 @@ def retrieve_pose(
     from scipy.spatial import cKDTree
 
     tree = cKDTree(part.points)
-    before = float(np.median(plane_residuals(placed, part.points, part.normals, tree)))
-    moved = apply_transform(placed, t_icp)
-    after = float(np.median(plane_residuals(moved, part.points, part.normals, tree)))
-    keep = after < before
+    before, spread_before = _fit(placed, part, tree)
+    after, spread_after = _fit(apply_transform(placed, t_icp), part, tree)
+    # Point-to-plane ICP can slide a flat part along its plane at no cost in plane residual;
+    # the symmetric point distance catches that, so both must not get worse.
+    keep = after < before and spread_after <= spread_before
     final_icp = t_icp if keep else np.eye(4)
     return Pose(
         coarse=coarse,
