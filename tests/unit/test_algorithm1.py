@@ -10,6 +10,7 @@ import pytest
 import scipy.sparse as sp
 
 from schemas.errors import InvalidRequest
+from tests.unit.labels import assert_valid_labels, in_box, majority
 from worker.pipeline.samples import (
     Box,
     box_union_surface,
@@ -51,24 +52,6 @@ from worker.pipeline.types import MeshData, PointCloud
 def _masks(rows: list[str]) -> np.ndarray:
     """Masks from strings of 0/1, one string a mask."""
     return np.array([[c == "1" for c in row] for row in rows], dtype=bool)
-
-
-def _in_box(points: np.ndarray, box: Box) -> np.ndarray:
-    lo, hi = np.asarray(box[0]), np.asarray(box[1])
-    return np.all((points >= lo - 1e-9) & (points <= hi + 1e-9), axis=1)
-
-
-def _majority(labels: np.ndarray) -> tuple[int, float]:
-    counts = np.bincount(labels)
-    return int(counts.argmax()), float(counts.max() / len(labels))
-
-
-def _assert_valid_labels(labels: np.ndarray, n: int) -> None:
-    assert labels.shape == (n,)
-    assert labels.dtype == np.int64
-    sizes = np.bincount(labels)
-    assert np.all(sizes > 0), "every label in 0..k-1 is used"
-    assert np.all(np.diff(sizes) <= 0), f"labels by descending size, got {sizes.tolist()}"
 
 
 def _line(n: int) -> np.ndarray:
@@ -206,7 +189,7 @@ def test_automatic_labels_and_the_segmenter_run_any_decoder() -> None:
     config = Algorithm1Config(work_points=256, n_prompts=16)
     segmenter = Algorithm1Segmenter(config, decoder=_HalvesDecoder())
     labels = segmenter.segment(PointCloud(points, np.tile([0.0, 0.0, 1.0], (600, 1))), seed=0)
-    _assert_valid_labels(labels, 600)
+    assert_valid_labels(labels, 600)
     for side in (points[:, 0] < 0, points[:, 0] >= 0):
         assert len(np.unique(labels[side])) == 1
     assert labels[points[:, 0] < 0][0] != labels[points[:, 0] >= 0][0]
@@ -262,8 +245,8 @@ def test_regions_grown_from_a_post_stop_at_the_slab_it_stands_on() -> None:
     assert cloud.normals is not None
     decoder = GeometricMaskDecoder(GeoDecoderConfig())
     decoder.prepare(cloud.points, cloud.normals)
-    on_post = _in_box(cloud.points, post) & (cloud.points[:, 2] > 0.3)
-    on_slab = _in_box(cloud.points, slab) & (cloud.points[:, 2] < 0.1 - 1e-6)
+    on_post = in_box(cloud.points, post) & (cloud.points[:, 2] > 0.3)
+    on_slab = in_box(cloud.points, slab) & (cloud.points[:, 2] < 0.1 - 1e-6)
     prompts = np.array([np.flatnonzero(on_post)[0], np.flatnonzero(on_slab)[0]])
     masks, scores = decoder.masks(prompts)
     assert masks.shape == (2, 3, len(cloud)) and scores.shape == (2, 3)
@@ -271,7 +254,7 @@ def test_regions_grown_from_a_post_stop_at_the_slab_it_stands_on() -> None:
     # Nested: each candidate contains the tighter one.
     assert np.all(masks[:, 0] <= masks[:, 1]) and np.all(masks[:, 1] <= masks[:, 2])
     best = masks[np.arange(2), scores.argmax(axis=1)]
-    post_points = _in_box(cloud.points, post)
+    post_points = in_box(cloud.points, post)
     assert best[0][post_points].mean() > 0.95, "the post's mask covers the post"
     assert best[0][~post_points].mean() < 0.02, "and stays off the slab"
     assert best[1][on_slab].mean() > 0.95 and best[1][post_points].mean() < 0.1
@@ -317,13 +300,13 @@ def test_chair_legs_are_parts_apart_from_the_seat(
     seconds = time.perf_counter() - start
     print(f"algorithm1 on chair({seed}), {len(cloud)} points: {seconds:.2f} s")
     assert seconds < 5.0
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     boxes = chair_boxes(seed)
-    seat_label, seat_share = _majority(labels[_in_box(cloud.points, boxes["seat"])])
+    seat_label, seat_share = majority(labels[in_box(cloud.points, boxes["seat"])])
     assert seat_share >= 0.8
     legs = []
     for name in ("leg0", "leg1", "leg2", "leg3"):
-        leg_label, share = _majority(labels[_in_box(cloud.points, boxes[name])])
+        leg_label, share = majority(labels[in_box(cloud.points, boxes[name])])
         assert share >= 0.9, f"{name}: only {share:.0%} of its points share a label"
         assert leg_label != seat_label, f"{name} is in the seat's part"
         legs.append(leg_label)
@@ -335,13 +318,13 @@ def test_table_legs_are_parts_apart_from_the_top(algorithm1: Algorithm1Segmenter
     start = time.perf_counter()
     labels = algorithm1.segment(cloud, seed=0)
     print(f"algorithm1 on table(0), {len(cloud)} points: {time.perf_counter() - start:.2f} s")
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     boxes = table_boxes(0)
-    top_label, top_share = _majority(labels[_in_box(cloud.points, boxes["top"])])
+    top_label, top_share = majority(labels[in_box(cloud.points, boxes["top"])])
     assert top_share >= 0.9
     legs = []
     for name in ("leg0", "leg1", "leg2", "leg3"):
-        leg_label, share = _majority(labels[_in_box(cloud.points, boxes[name])])
+        leg_label, share = majority(labels[in_box(cloud.points, boxes[name])])
         assert share >= 0.9 and leg_label != top_label
         legs.append(leg_label)
     assert len(set(legs)) == 4
@@ -350,10 +333,10 @@ def test_table_legs_are_parts_apart_from_the_top(algorithm1: Algorithm1Segmenter
 def test_mug_handle_is_apart_from_the_body(algorithm1: Algorithm1Segmenter) -> None:
     cloud = sample_surface(mug(0), 8192, seed=0)
     labels = algorithm1.segment(cloud, seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     # The body's radius is at most 0.048: points farther out are on the handle.
     handle = np.hypot(cloud.points[:, 0], cloud.points[:, 1]) > 0.0485
-    body_label, body_share = _majority(labels[~handle])
+    body_label, body_share = majority(labels[~handle])
     assert body_share >= 0.95
     assert np.mean(labels[handle] != body_label) >= 0.9
 
@@ -368,16 +351,16 @@ def test_separated_boxes_are_two_pure_parts(algorithm1: Algorithm1Segmenter) -> 
     boxes: list[Box] = [((0.0, 0.0, 0.0), (1.0, 0.5, 0.3)), ((1.4, 0.0, 0.0), (2.0, 0.6, 0.6))]
     cloud = _cloud_of(boxes, 6000, seed=3)
     labels = algorithm1.segment(cloud, seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     assert labels.max() + 1 == 2
-    found = [np.unique(labels[_in_box(cloud.points, box)]) for box in boxes]
+    found = [np.unique(labels[in_box(cloud.points, box)]) for box in boxes]
     assert all(len(f) == 1 for f in found) and found[0][0] != found[1][0]
 
 
 def test_works_without_normals(algorithm1: Algorithm1Segmenter) -> None:
     cloud = sample_surface(table(0), 4096, seed=0)
     labels = algorithm1.segment(PointCloud(cloud.points), seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     assert labels.max() + 1 > 1
 
 

@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from schemas.errors import InvalidRequest
+from tests.unit.labels import assert_valid_labels, in_box, majority
 from worker.pipeline.samples import (
     Box,
     box_union_surface,
@@ -27,26 +28,6 @@ from worker.pipeline.segment.convex import (
 from worker.pipeline.types import MeshData, PointCloud
 
 
-def _in_box(points: np.ndarray, box: Box) -> np.ndarray:
-    lo, hi = np.asarray(box[0]), np.asarray(box[1])
-    return np.all((points >= lo - 1e-9) & (points <= hi + 1e-9), axis=1)
-
-
-def _majority(labels: np.ndarray) -> tuple[int, float]:
-    """(most common label, its share) of a non-empty label array."""
-    counts = np.bincount(labels)
-    return int(counts.argmax()), float(counts.max() / len(labels))
-
-
-def _assert_valid_labels(labels: np.ndarray, n: int) -> None:
-    assert labels.shape == (n,)
-    assert labels.dtype == np.int64
-    k = int(labels.max()) + 1
-    sizes = np.bincount(labels, minlength=k)
-    assert np.all(sizes > 0), "every label in 0..k-1 is used"
-    assert np.all(np.diff(sizes) <= 0), f"labels by descending size, got {sizes.tolist()}"
-
-
 @pytest.fixture(scope="module")
 def convex() -> ConvexSegmenter:
     segmenter = SEGMENTERS.get("convex").build({})
@@ -63,14 +44,14 @@ def chair_cloud() -> PointCloud:
 def test_chair_legs_are_parts_apart_from_the_seat(convex: ConvexSegmenter, seed: int) -> None:
     cloud = sample_surface(chair(seed), 8192, seed=seed)
     labels = convex.segment(cloud, seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     assert labels.max() + 1 > 1
 
     boxes = chair_boxes(seed)
-    seat_label, _ = _majority(labels[_in_box(cloud.points, boxes["seat"])])
+    seat_label, _ = majority(labels[in_box(cloud.points, boxes["seat"])])
     leg_labels = []
     for name in ("leg0", "leg1", "leg2", "leg3"):
-        leg_label, share = _majority(labels[_in_box(cloud.points, boxes[name])])
+        leg_label, share = majority(labels[in_box(cloud.points, boxes[name])])
         assert share >= 0.9, f"{name}: only {share:.0%} of its points share a label"
         assert leg_label != seat_label, f"{name} is in the seat's part"
         leg_labels.append(leg_label)
@@ -80,12 +61,12 @@ def test_chair_legs_are_parts_apart_from_the_seat(convex: ConvexSegmenter, seed:
 def test_table_legs_are_parts_apart_from_the_top(convex: ConvexSegmenter) -> None:
     cloud = sample_surface(table(0), 8192, seed=0)
     labels = convex.segment(cloud, seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     boxes = table_boxes(0)
-    top_label, top_share = _majority(labels[_in_box(cloud.points, boxes["top"])])
+    top_label, top_share = majority(labels[in_box(cloud.points, boxes["top"])])
     assert top_share >= 0.9
     for name in ("leg0", "leg1", "leg2", "leg3"):
-        leg_label, share = _majority(labels[_in_box(cloud.points, boxes[name])])
+        leg_label, share = majority(labels[in_box(cloud.points, boxes[name])])
         assert share >= 0.9 and leg_label != top_label
 
 
@@ -107,11 +88,11 @@ def test_separated_boxes_are_pure_parts(convex: ConvexSegmenter) -> None:
     mesh = MeshData(np.asarray(surface.vertices, float), np.asarray(surface.faces, np.int64))
     cloud = sample_surface(mesh, 6000, seed=3)
     labels = convex.segment(cloud, seed=0)
-    _assert_valid_labels(labels, len(cloud))
+    assert_valid_labels(labels, len(cloud))
     assert labels.max() + 1 == 2, "two convex boxes are two parts, no more"
     found = []
     for box in boxes:
-        inside = labels[_in_box(cloud.points, box)]
+        inside = labels[in_box(cloud.points, box)]
         assert len(np.unique(inside)) == 1, "a box is split or shares points with the other"
         found.append(int(inside[0]))
     assert found[0] != found[1]
@@ -119,7 +100,7 @@ def test_separated_boxes_are_pure_parts(convex: ConvexSegmenter) -> None:
 
 def test_works_without_normals(convex: ConvexSegmenter, chair_cloud: PointCloud) -> None:
     labels = convex.segment(PointCloud(chair_cloud.points), seed=0)
-    _assert_valid_labels(labels, len(chair_cloud))
+    assert_valid_labels(labels, len(chair_cloud))
     assert labels.max() + 1 > 1
 
 
@@ -136,7 +117,7 @@ def test_registry_builds_with_config() -> None:
 
 def test_max_parts_is_respected(chair_cloud: PointCloud) -> None:
     labels = ConvexSegmenter(ConvexConfig(max_parts=3)).segment(chair_cloud, seed=0)
-    _assert_valid_labels(labels, len(chair_cloud))
+    assert_valid_labels(labels, len(chair_cloud))
     assert labels.max() + 1 <= 3
 
 
