@@ -675,9 +675,9 @@ class DecodedTriangles:
 class TokenMeshGenerator:
     """Normalize each part, run the network once per ``batch_size`` parts, decode each row.
 
-    Subclasses fix the scheme: the class constants below and ``decode``/``dequantize``/
-    ``load_network``. Meshes come back in :data:`OUTPUT_FRAME` (see :class:`PartFrame`);
-    ``meta`` carries ``center_*`` and ``scale`` to go back to the world.
+    Subclasses fix the scheme: the class constants below, ``upstream_factory`` and
+    ``decode``/``dequantize``. Meshes come back in :data:`OUTPUT_FRAME` (see
+    :class:`PartFrame`); ``meta`` carries ``center_*`` and ``scale`` to go back to the world.
     """
 
     plugin: ClassVar[str]
@@ -689,21 +689,44 @@ class TokenMeshGenerator:
     vocab_size: ClassVar[int]
     leading_tokens: ClassVar[tuple[int, ...]] = ()
     normalization: ClassVar[str]
+    upstream_key: ClassVar[str]  # a state-dict key that marks an upstream checkpoint
+    upstream_name: ClassVar[str]
+
     output_frame: ClassVar[str] = OUTPUT_FRAME
 
     def __init__(self, config: AutoregressiveConfig, network: TokenNetwork | None = None) -> None:
         self.config = config
-        self.device = resolve_device(config.device)
+        self.device = resolve_device(config.device, plugin=self.plugin)
         self.dtype = resolve_dtype(config.dtype, self.device)
         self.network: TokenNetwork = (
             network if network is not None else self.load_network(config, self.device, self.dtype)
         )
 
-    # scheme hooks
     @classmethod
     def load_network(
-        cls, config: AutoregressiveConfig, device: torch.device, dtype: torch.dtype
+        cls,
+        config: AutoregressiveConfig,
+        device: torch.device | None = None,
+        dtype: torch.dtype | None = None,
     ) -> TokenNetwork:
+        """The network from ``config.weights`` (or ``$env_var``); nothing is downloaded."""
+        return load_token_network(
+            config,
+            plugin=cls.plugin,
+            env_var=cls.env_var,
+            vocab_size=cls.vocab_size,
+            eos_token=cls.eos_token,
+            upstream_key=cls.upstream_key,
+            upstream_name=cls.upstream_name,
+            upstream=cls.upstream_factory,
+            device=device,
+            dtype=dtype,
+        )
+
+    # scheme hooks
+    @staticmethod
+    def upstream_factory(checkpoint: Checkpoint) -> Any:
+        """The adapter for an upstream checkpoint (needs the upstream package)."""
         raise NotImplementedError
 
     def decode(self, content: IntArray) -> DecodedTriangles:

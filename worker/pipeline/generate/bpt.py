@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worker.pipeline.generate import AutoregressiveConfig, BptConfig
+from worker.pipeline.generate import BptConfig
 from worker.pipeline.generate.autoregressive import (
     Architecture,
     Checkpoint,
@@ -36,7 +36,6 @@ from worker.pipeline.generate.autoregressive import (
     TokenMeshGenerator,
     TokenNetwork,
     filter_logits,
-    load_token_network,
 )
 from worker.pipeline.types import FloatArray, IntArray
 
@@ -213,26 +212,6 @@ def _upstream_network(checkpoint: Checkpoint) -> UpstreamBpt:
     return UpstreamBpt(net)
 
 
-def load_model(
-    config: AutoregressiveConfig,
-    device: torch.device | None = None,
-    dtype: torch.dtype | None = None,
-) -> TokenNetwork:
-    """The network from ``config.weights`` (or $MESHRAG_BPT_WEIGHTS); nothing is downloaded."""
-    return load_token_network(
-        config,
-        plugin=PLUGIN,
-        env_var=ENV_VAR,
-        vocab_size=VOCAB_SIZE,
-        eos_token=EOS,
-        upstream_key="sos_token",
-        upstream_name="BPT",
-        upstream=_upstream_network,
-        device=device,
-        dtype=dtype,
-    )
-
-
 class BptGenerator(TokenMeshGenerator):
     """BPT per part; meshes in the unit part frame (see the module docstring)."""
 
@@ -243,16 +222,13 @@ class BptGenerator(TokenMeshGenerator):
     output_to_unit = 1.0 / INPUT_SCALE
     eos_token = EOS
     vocab_size = VOCAB_SIZE
+    upstream_key = "sos_token"
+    upstream_name = "BPT"
+    upstream_factory = staticmethod(_upstream_network)
     normalization = NORMALIZATION
 
     def __init__(self, config: BptConfig, network: TokenNetwork | None = None) -> None:
         super().__init__(config, network)
-
-    @classmethod
-    def load_network(
-        cls, config: AutoregressiveConfig, device: torch.device, dtype: torch.dtype
-    ) -> TokenNetwork:
-        return load_model(config, device, dtype)
 
     def decode(self, content: IntArray) -> DecodedTriangles:
         return decode_patches(content)

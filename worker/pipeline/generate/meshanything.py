@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worker.pipeline.generate import AutoregressiveConfig, MeshAnythingConfig
+from worker.pipeline.generate import MeshAnythingConfig
 from worker.pipeline.generate.autoregressive import (
     Architecture,
     Checkpoint,
@@ -38,7 +38,6 @@ from worker.pipeline.generate.autoregressive import (
     ModelUnavailable,
     TokenMeshGenerator,
     TokenNetwork,
-    load_token_network,
 )
 from worker.pipeline.types import FloatArray, IntArray
 
@@ -188,26 +187,6 @@ def _upstream_network(checkpoint: Checkpoint) -> UpstreamMeshAnything:
     return UpstreamMeshAnything(net)
 
 
-def load_model(
-    config: AutoregressiveConfig,
-    device: torch.device | None = None,
-    dtype: torch.dtype | None = None,
-) -> TokenNetwork:
-    """The network from ``config.weights`` (or $MESHRAG_MESHANYTHING_WEIGHTS); no downloads."""
-    return load_token_network(
-        config,
-        plugin=PLUGIN,
-        env_var=ENV_VAR,
-        vocab_size=VOCAB_SIZE,
-        eos_token=EOS,
-        upstream_key="cond_head_proj.weight",
-        upstream_name="MeshAnything V2",
-        upstream=_upstream_network,
-        device=device,
-        dtype=dtype,
-    )
-
-
 class MeshAnythingGenerator(TokenMeshGenerator):
     """MeshAnything V2 per part; meshes in the unit part frame (see the module docstring)."""
 
@@ -218,17 +197,14 @@ class MeshAnythingGenerator(TokenMeshGenerator):
     output_to_unit = 2.0
     eos_token = EOS
     vocab_size = VOCAB_SIZE
+    upstream_key = "cond_head_proj.weight"
+    upstream_name = "MeshAnything V2"
+    upstream_factory = staticmethod(_upstream_network)
     leading_tokens = (BOS,)
     normalization = NORMALIZATION
 
     def __init__(self, config: MeshAnythingConfig, network: TokenNetwork | None = None) -> None:
         super().__init__(config, network)
-
-    @classmethod
-    def load_network(
-        cls, config: AutoregressiveConfig, device: torch.device, dtype: torch.dtype
-    ) -> TokenNetwork:
-        return load_model(config, device, dtype)
 
     def decode(self, content: IntArray) -> DecodedTriangles:
         return decode_adjacent(content)
