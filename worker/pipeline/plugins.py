@@ -11,9 +11,11 @@ entry-point groups ``meshrag.segmenters`` and ``meshrag.generators``, each entry
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -21,6 +23,13 @@ from pydantic import BaseModel, ValidationError
 from schemas.errors import InvalidRequest, UnknownPlugin
 
 PluginT = TypeVar("PluginT")
+
+
+def env_path(var: str) -> Path | None:
+    """A path from the environment variable ``var``, or None when it is unset or blank
+    (plugin configs default their local weights path this way)."""
+    value = os.environ.get(var, "").strip()
+    return Path(value) if value else None
 
 
 class PluginNeeds(BaseModel):

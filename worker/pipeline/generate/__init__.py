@@ -7,12 +7,13 @@ frame. Placing the mesh back is retrieval's job (:mod:`worker.pipeline.retrieve`
 
 from __future__ import annotations
 
+import pathlib
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.pipeline.plugins import PluginNeeds, PluginSpec, Registry
+from worker.pipeline.plugins import PluginNeeds, PluginSpec, Registry, env_path
 from worker.pipeline.types import MeshData, PointCloud
 
 
@@ -34,16 +35,19 @@ class Generator(Protocol):
         ...
 
 
-class HullConfig(BaseModel):
+class _FaceBudget(BaseModel):
+    """What every CPU generator's config has: the faces a part may take."""
+
     model_config = ConfigDict(extra="forbid")
 
     face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
 
 
-class SurfaceConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class HullConfig(_FaceBudget):
+    pass
 
-    face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
+
+class SurfaceConfig(_FaceBudget):
     depth: int = Field(default=6, ge=4, le=10, description="Poisson octree depth")
     trim: float = Field(
         default=0.01, ge=0.0, lt=1.0, description="drop vertices under this density quantile"
@@ -56,10 +60,7 @@ class SurfaceConfig(BaseModel):
     )
 
 
-class AutoConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    face_budget: int = Field(default=800, ge=4, le=100_000, description="faces per part")
+class AutoConfig(_FaceBudget):
     concavity: float = Field(
         default=0.03, gt=0.0, description="hull when the part's hull stays this close to it"
     )
@@ -104,16 +105,6 @@ GENERATORS.register(
 # -- autoregressive mesh models (GPU) -------------------------------------------------------
 # Their implementations import torch; these configs and specs stay light.
 
-import pathlib  # noqa: E402
-from typing import Literal  # noqa: E402
-
-
-def _env_path(var: str) -> pathlib.Path | None:
-    import os
-
-    value = os.environ.get(var, "").strip()
-    return pathlib.Path(value) if value else None
-
 
 class AutoregressiveConfig(BaseModel):
     """Settings both autoregressive generators share; see their subclasses for defaults."""
@@ -140,7 +131,7 @@ class MeshAnythingConfig(AutoregressiveConfig):
     uses temperature 1, top-k 50, top-p 0.95) and room for its 1600-face maximum."""
 
     weights: pathlib.Path | None = Field(
-        default_factory=lambda: _env_path("MESHRAG_MESHANYTHING_WEIGHTS"),
+        default_factory=lambda: env_path("MESHRAG_MESHANYTHING_WEIGHTS"),
         description="local checkpoint; default $MESHRAG_MESHANYTHING_WEIGHTS",
     )
     max_new_tokens: int = Field(default=10_083, ge=9, le=200_000, description="tokens per part")
@@ -152,7 +143,7 @@ class BptConfig(AutoregressiveConfig):
     and its ``max_seq_len`` of 10000 tokens."""
 
     weights: pathlib.Path | None = Field(
-        default_factory=lambda: _env_path("MESHRAG_BPT_WEIGHTS"),
+        default_factory=lambda: env_path("MESHRAG_BPT_WEIGHTS"),
         description="local checkpoint; default $MESHRAG_BPT_WEIGHTS",
     )
 

@@ -5,11 +5,12 @@ Built-ins are registered here explicitly; see :mod:`worker.pipeline.plugins`.
 
 from __future__ import annotations
 
-from typing import Protocol
+import pathlib
+from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.pipeline.plugins import PluginNeeds, PluginSpec, Registry
+from worker.pipeline.plugins import PluginNeeds, PluginSpec, Registry, env_path
 from worker.pipeline.types import IntArray, PointCloud
 
 
@@ -146,15 +147,6 @@ SEGMENTERS.register(
 # -- P3-SAM (GPU) ---------------------------------------------------------------------------
 # Its implementation imports torch; this config and spec stay light.
 
-import os  # noqa: E402
-import pathlib  # noqa: E402
-from typing import Literal  # noqa: E402
-
-
-def _p3sam_weights() -> pathlib.Path | None:
-    value = os.environ.get("MESHRAG_P3SAM_WEIGHTS", "").strip()
-    return pathlib.Path(value) if value else None
-
 
 def _p3sam_algorithm1() -> Algorithm1Config:
     # Upstream's automatic mode prompts 400 FPS points (demo/auto_mask.py).
@@ -168,7 +160,7 @@ class P3SamConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     weights: pathlib.Path | None = Field(
-        default_factory=_p3sam_weights,
+        default_factory=lambda: env_path("MESHRAG_P3SAM_WEIGHTS"),
         description="local checkpoint file or directory; default $MESHRAG_P3SAM_WEIGHTS; "
         "never downloaded",
     )
