@@ -249,8 +249,8 @@ def evaluate_object(
     generator_config: dict[str, Any] | None = None,
 ) -> ObjectReport:
     from worker.pipeline.assemble import place
-    from worker.pipeline.retrieve import sample_mesh
     from worker.pipeline.run import run_pipeline
+    from worker.pipeline.sampling import sample_mesh
 
     gt = load_mesh(path)
     pts, nrm = sample_mesh(gt, points, np.random.default_rng(seed))
@@ -324,8 +324,8 @@ def batch_sweep(
 ) -> dict[int, float]:
     """Generation seconds for all parts of all objects at each batch size (same parts),
     the median of ``repeats`` interleaved rounds."""
-    from worker.pipeline.retrieve import sample_mesh
     from worker.pipeline.run import generate_parts, segment_cloud
+    from worker.pipeline.sampling import sample_mesh
 
     parts = []
     for path in paths:

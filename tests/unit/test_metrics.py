@@ -35,7 +35,7 @@ from worker.pipeline.metrics import (
     normal_consistency,
     normalize_pair,
 )
-from worker.pipeline.retrieve import sample_mesh
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import MeshData
 
 N = DEFAULT_SAMPLES

@@ -13,9 +13,9 @@ from worker.pipeline.retrieve import (
     apply_transform,
     coarse_transform,
     retrieve_pose,
-    sample_mesh,
     transform_normals,
 )
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import MeshData, PointCloud
 
 

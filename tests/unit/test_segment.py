@@ -17,12 +17,12 @@ from worker.pipeline.samples import (
     table,
     table_boxes,
 )
+from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.segment import SEGMENTERS, ConvexConfig
 from worker.pipeline.segment.convex import (
     ConvexSegmenter,
     best_sweep_cut,
     concavity,
-    farthest_point_indices,
     relabel_by_size,
 )
 from worker.pipeline.types import MeshData, PointCloud

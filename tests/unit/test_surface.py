@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from worker.pipeline.generate import GENERATORS
 from worker.pipeline.generate.hull import normalize
-from worker.pipeline.retrieve import sample_mesh
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import MeshData, PointCloud
 
 

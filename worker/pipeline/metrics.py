@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from worker.pipeline.retrieve import sample_mesh
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 __all__ = [

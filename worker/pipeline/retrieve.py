@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import FloatArray, MeshData, PointCloud
 
 _EPS = 1e-9
@@ -58,23 +59,6 @@ def transform_normals(normals: FloatArray, transform: FloatArray) -> FloatArray:
     m = np.linalg.inv(transform[:3, :3]).T
     out = normals @ m.T
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), _EPS)
-
-
-def sample_mesh(mesh: MeshData, n: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
-    """Area-weighted surface samples: (points (n,3), face normals (n,3))."""
-    tri = mesh.vertices[mesh.faces]  # (f,3,3)
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area2 = np.linalg.norm(cross, axis=1)
-    if not np.isfinite(area2).all() or area2.sum() <= 0:
-        raise ValueError("mesh has no surface area to sample")
-    face = rng.choice(len(tri), size=n, p=area2 / area2.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    t = tri[face]
-    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    nrm = cross[face] / np.maximum(area2[face, None], _EPS)
-    return pts, nrm
 
 
 def icp_point_to_plane(

@@ -19,6 +19,7 @@ import open3d as o3d
 from scipy.spatial import ConvexHull, QhullError
 
 from worker.pipeline.generate import HullConfig, PartOutcome
+from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
 NORMALIZATION = "aabb_center_max_abs_unit"
@@ -90,20 +91,6 @@ def _solid_points(points: FloatArray) -> tuple[FloatArray, bool]:
         offset = _THICKNESS * vt[2]
         return np.concatenate([unique + offset, unique - offset]), True
     return unique, False
-
-
-def farthest_point_indices(points: FloatArray, m: int, seed: int) -> IntArray:
-    """``m`` indices by farthest point sampling (first pick seeded). points : (n,3) float."""
-    n = len(points)
-    if m >= n:
-        return np.arange(n, dtype=np.int64)
-    chosen = np.empty(m, dtype=np.int64)
-    chosen[0] = int(np.random.default_rng(seed).integers(n))
-    dist = np.sum((points - points[chosen[0]]) ** 2, axis=1)
-    for i in range(1, m):
-        chosen[i] = int(np.argmax(dist))
-        np.minimum(dist, np.sum((points - points[chosen[i]]) ** 2, axis=1), out=dist)
-    return np.sort(chosen)
 
 
 def _decimate(vertices: FloatArray, faces: IntArray, budget: int) -> FloatArray | None:

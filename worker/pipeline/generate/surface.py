@@ -17,7 +17,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from worker.pipeline.generate import AutoConfig, PartOutcome, SurfaceConfig
 from worker.pipeline.generate.hull import fit_box, hull_part, normalize
-from worker.pipeline.retrieve import sample_mesh
+from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import FloatArray, MeshData, PointCloud
 
 NORMALIZATION = "aabb_center_max_abs_unit"

@@ -34,8 +34,9 @@ from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.segment import Algorithm1Config
-from worker.pipeline.segment.convex import farthest_point_indices, relabel_by_size
+from worker.pipeline.segment.convex import relabel_by_size
 from worker.pipeline.segment.geodecoder import GeometricMaskDecoder
 from worker.pipeline.types import FloatArray, IntArray, PointCloud
 

@@ -40,6 +40,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, maxi
 from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.segment import ConvexConfig
 from worker.pipeline.types import FloatArray, IntArray, PointCloud
 
@@ -58,37 +59,6 @@ _HULL_SAMPLES = 768
 _BAND = 0.08
 # Up to this size a dense eigensolver is cheaper than factorizing for shift-invert.
 _DENSE_EIG_LIMIT = 64
-
-
-def farthest_point_indices(points: FloatArray, m: int, seed: int) -> Index:
-    """Indices of ``m`` points picked by farthest point sampling, sorted.
-
-    points : (n,3) float.  Returns (min(m,n),) int64; the first pick is chosen by the seed.
-    """
-    n = len(points)
-    if m >= n:
-        return np.arange(n, dtype=np.int64)
-    first = int(np.random.default_rng(seed).integers(n))
-    # One contiguous array per axis and preallocated buffers: the loop runs m times, so
-    # per-iteration allocation and the strided (n,3) reduction would dominate.
-    x, y, z = (np.ascontiguousarray(points[:, i]) for i in range(3))
-    dist = (x - x[first]) ** 2 + (y - y[first]) ** 2 + (z - z[first]) ** 2
-    tmp, tmp2 = np.empty(n), np.empty(n)
-    chosen = np.empty(m, dtype=np.int64)
-    chosen[0] = first
-    for i in range(1, m):
-        j = int(dist.argmax())
-        chosen[i] = j
-        np.subtract(x, x[j], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.subtract(y, y[j], out=tmp2)
-        np.multiply(tmp2, tmp2, out=tmp2)
-        tmp += tmp2
-        np.subtract(z, z[j], out=tmp2)
-        np.multiply(tmp2, tmp2, out=tmp2)
-        tmp += tmp2
-        np.minimum(dist, tmp, out=dist)
-    return np.sort(chosen)
 
 
 def estimate_normals(points: FloatArray, neighbours: Index) -> FloatArray:
