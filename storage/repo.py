@@ -296,16 +296,6 @@ def add_seconds(
     return dict(values.get("stage_seconds", row.stage_seconds or {}))
 
 
-def add_stage_seconds(session: Session, job_id: uuid.UUID, seconds: dict[str, float]) -> None:
-    add_seconds(session, job_id, stages=seconds)
-
-
-def bump_attempts(session: Session, job_id: uuid.UUID) -> int:
-    job = get_job(session, job_id, lock=True)
-    job.attempts = (job.attempts or 0) + 1
-    return job.attempts
-
-
 def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any]) -> None:
     session.execute(
         update(Job)
