@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -49,15 +50,59 @@ def export_scene(
     return data if isinstance(data, bytes) else str(data).encode()
 
 
+#: The part-blob layout: little-endian doubles for positions, triangles as uchar-counted
+#: int32 lists. Written by :func:`mesh_to_ply` and read back without a mesh library.
+_PART_PLY_HEADER = (
+    "ply\nformat binary_little_endian 1.0\ncomment meshrag part\n"
+    "element vertex {v}\nproperty double x\nproperty double y\nproperty double z\n"
+    "element face {f}\nproperty list uchar int vertex_indices\nend_header\n"
+)
+_PART_PLY_RE = re.compile(
+    rb"ply\nformat binary_little_endian 1.0\ncomment meshrag part\n"
+    rb"element vertex (\d+)\nproperty double x\nproperty double y\nproperty double z\n"
+    rb"element face (\d+)\nproperty list uchar int vertex_indices\nend_header\n"
+)
+_FACE_ROW = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+
+
 def mesh_to_ply(mesh: MeshData) -> bytes:
-    """A part mesh as binary PLY bytes (what part blobs hold)."""
-    data = _trimesh(mesh).export(file_type="ply", encoding="binary")
-    assert isinstance(data, bytes)
-    return data
+    """A triangle mesh as binary PLY bytes (what part blobs hold), deterministic.
+
+    Layout: ``_PART_PLY_HEADER``, then (v,3) ``<f8`` positions, then f rows of
+    (uchar 3, 3 × ``<i4``) indices. Any PLY reader opens it.
+    """
+    vertices = np.ascontiguousarray(mesh.vertices, dtype="<f8")
+    faces = np.asarray(mesh.faces)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError("mesh faces refer to vertices that do not exist")
+    rows = np.empty(len(faces), dtype=_FACE_ROW)
+    rows["n"] = 3
+    rows["v"] = faces
+    header = _PART_PLY_HEADER.format(v=len(vertices), f=len(faces)).encode("ascii")
+    return header + vertices.tobytes() + rows.tobytes()
 
 
 def mesh_from_bytes(data: bytes, fmt: str = "ply") -> MeshData:
-    """Read a mesh blob back: vertices (v,3) float64, faces (f,3) int64."""
+    """Read a mesh blob back: vertices (v,3) float64, faces (f,3) int64.
+
+    Part blobs written by :func:`mesh_to_ply` are read directly (a few microseconds);
+    any other file goes through trimesh.
+    """
+    match = _PART_PLY_RE.match(data) if fmt == "ply" else None
+    if match is not None:
+        n_v, n_f = int(match.group(1)), int(match.group(2))
+        start = match.end()
+        end_v = start + 24 * n_v
+        if len(data) != end_v + _FACE_ROW.itemsize * n_f:
+            raise ValueError(
+                f"part PLY is {len(data)} bytes; its header promises {n_v} vertices "
+                f"and {n_f} faces ({end_v + _FACE_ROW.itemsize * n_f} bytes)"
+            )
+        vertices = np.frombuffer(data, dtype="<f8", count=3 * n_v, offset=start).reshape(n_v, 3)
+        rows = np.frombuffer(data, dtype=_FACE_ROW, count=n_f, offset=end_v)
+        if n_f and (np.any(rows["n"] != 3) or rows["v"].min() < 0 or rows["v"].max() >= n_v):
+            raise ValueError("part PLY has a face that is not a triangle of its vertices")
+        return MeshData(vertices.astype(np.float64), rows["v"].astype(np.int64))
     import trimesh
 
     loaded: Any = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="mesh")
