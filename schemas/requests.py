@@ -9,6 +9,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.prompts import Prompt
 
+#: The default pipeline: convex decomposition, then per part the hull when it is nearly
+#: convex and the shrink-wrapped hull otherwise (see ``worker/pipeline/generate``).
+DEFAULT_SEGMENTER = "convex"
+DEFAULT_GENERATOR = "auto"
+
 
 class GenerateRequest(BaseModel):
     """Generate a mesh from a prompt; the result becomes the next version of an asset.
@@ -22,9 +27,9 @@ class GenerateRequest(BaseModel):
     prompt: Prompt
     asset_id: uuid.UUID | None = None
     asset_name: str | None = Field(default=None, min_length=1, max_length=200)
-    segmenter: str = Field(default="convex", min_length=1, max_length=64)
+    segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
     segmenter_config: dict[str, Any] = Field(default_factory=dict)
-    generator: str = Field(default="hull", min_length=1, max_length=64)
+    generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
     generator_config: dict[str, Any] = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64, description="parts per generation task")
     seed: int = Field(default=0, ge=0, le=2**31 - 1)

@@ -12,6 +12,7 @@ from typing import Any
 
 from schemas.errors import InvalidRequest, MeshragError
 from schemas.jobs import JobState, JobStatus, Stage
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
 from worker.config import Settings
 
 STAGES = [s.value for s in Stage]
@@ -334,8 +335,8 @@ def cmd_schema(args: argparse.Namespace) -> int:
 def _job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--asset", help="add a version to this asset id (default: a new asset)")
     p.add_argument("--name", help="name of the new asset (default: the file's stem)")
-    p.add_argument("--segmenter", default="convex")
-    p.add_argument("--generator", default="hull")
+    p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
+    p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--points", type=int, default=8192, help="prompt points (meshes are sampled)")
@@ -404,8 +405,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--points", type=int, default=8192)
     p.add_argument("--samples", type=int, default=30_000, help="surface samples per metric")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--segmenter", default="convex")
-    p.add_argument("--generator", default="hull")
+    p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
+    p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--segmenter-config", help="JSON, e.g. '{\"max_parts\": 32}'")
     p.add_argument("--generator-config", help="JSON, e.g. '{\"face_budget\": 400}'")

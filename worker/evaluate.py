@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
 from worker.pipeline.metrics import MeshMetrics
 from worker.pipeline.types import IntArray, MeshData, PointCloud
 
@@ -240,8 +241,8 @@ def evaluate_object(
     *,
     points: int = 8192,
     seed: int = 0,
-    segmenter: str = "convex",
-    generator: str = "hull",
+    segmenter: str = DEFAULT_SEGMENTER,
+    generator: str = DEFAULT_GENERATOR,
     batch_size: int = 8,
     samples: int = 30_000,
     labels_dir: Path | None = None,
@@ -318,8 +319,8 @@ def batch_sweep(
     *,
     points: int = 8192,
     seed: int = 0,
-    segmenter: str = "convex",
-    generator: str = "hull",
+    segmenter: str = DEFAULT_SEGMENTER,
+    generator: str = DEFAULT_GENERATOR,
     repeats: int = 3,
 ) -> dict[int, float]:
     """Generation seconds for all parts of all objects at each batch size (same parts),

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
 from worker.pipeline.assemble import place
 from worker.pipeline.retrieve import Pose, retrieve_pose
 from worker.pipeline.stages import PartCloud, make_batches, split_parts
@@ -71,9 +72,9 @@ def generate_parts(
 def run_pipeline(
     cloud: PointCloud,
     *,
-    segmenter: str = "convex",
+    segmenter: str = DEFAULT_SEGMENTER,
     segmenter_config: dict[str, Any] | None = None,
-    generator: str = "hull",
+    generator: str = DEFAULT_GENERATOR,
     generator_config: dict[str, Any] | None = None,
     batch_size: int = 8,
     seed: int = 0,

@@ -60,9 +60,23 @@ class SurfaceConfig(_FaceBudget):
     )
 
 
+class WrapConfig(_FaceBudget):
+    face_budget: int = Field(
+        default=200, ge=4, le=100_000, description="faces per part after decimation"
+    )
+    edge: float = Field(
+        default=0.12, gt=0.0, le=2.0, description="longest hull edge before projection (normalized)"
+    )
+    neighbours: int = Field(default=8, ge=1, le=64, description="points per tangent plane")
+    rounds: int = Field(default=2, ge=0, le=10, description="projection passes")
+
+
 class AutoConfig(_FaceBudget):
     concavity: float = Field(
         default=0.03, gt=0.0, description="hull when the part's hull stays this close to it"
+    )
+    concave: Literal["wrap", "surface"] = Field(
+        default="wrap", description="generator for the parts that are not nearly convex"
     )
 
 
@@ -88,6 +102,17 @@ GENERATORS.register(
         ),
         target="worker.pipeline.generate.surface:SurfaceGenerator",
         summary="Poisson surface of the part, trimmed and decimated to the face budget",
+    )
+)
+GENERATORS.register(
+    PluginSpec(
+        name="wrap",
+        config=WrapConfig,
+        needs=PluginNeeds(
+            device="cpu", normals=True, normalization="aabb_center_max_abs_unit", batch_size=64
+        ),
+        target="worker.pipeline.generate.wrap:WrapGenerator",
+        summary="convex hull shrink-wrapped onto the part's points, decimated to the budget",
     )
 )
 GENERATORS.register(

@@ -15,8 +15,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from worker.pipeline.generate import AutoConfig, PartOutcome, SurfaceConfig
+from worker.pipeline.generate import AutoConfig, PartOutcome, SurfaceConfig, WrapConfig
 from worker.pipeline.generate.hull import fit_box, hull_part, normalize
+from worker.pipeline.generate.wrap import wrap_part
 from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import FloatArray, MeshData, PointCloud
 
@@ -126,6 +127,7 @@ class AutoGenerator:
     def __init__(self, config: AutoConfig) -> None:
         self.config = config
         self.surface = SurfaceGenerator(SurfaceConfig(face_budget=config.face_budget))
+        self.wrap = WrapConfig(face_budget=min(config.face_budget, WrapConfig().face_budget))
 
     def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
         outcomes = []
@@ -134,6 +136,8 @@ class AutoGenerator:
                 rng = np.random.default_rng(seed + index)
                 if part_concavity(part.points, rng) <= self.config.concavity:
                     mesh = hull_part(part.points, self.config.face_budget, seed + index)
+                elif self.config.concave == "wrap":
+                    mesh = wrap_part(part.points, part.normals, self.wrap, seed + index)
                 else:
                     mesh = self.surface.one(part, seed + index)
                 outcomes.append(PartOutcome(mesh=mesh))
