@@ -306,8 +306,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
     sizes = [int(s) for s in args.sweep.split(",") if s.strip()]
     if sizes:
+        swept = paths[: args.sweep_objects] if args.sweep_objects > 0 else paths
         report.sweep = batch_sweep(
-            paths,
+            swept,
             sizes,
             points=args.points,
             seed=args.seed,
@@ -315,7 +316,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             generator=args.generator,
         )
     if args.plot and report.sweep:
-        plot_sweep(report.sweep, Path(args.plot), title=f"{args.generator}: {len(paths)} objects")
+        n_swept = min(len(paths), args.sweep_objects) if args.sweep_objects > 0 else len(paths)
+        plot_sweep(report.sweep, Path(args.plot), title=f"{args.generator}: {n_swept} objects")
     if args.json:
         Path(args.json).write_text(report.to_json())
     markdown = report.to_markdown()
@@ -411,6 +413,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--segmenter-config", help="JSON, e.g. '{\"max_parts\": 32}'")
     p.add_argument("--generator-config", help="JSON, e.g. '{\"face_budget\": 400}'")
     p.add_argument("--sweep", default="1,2,4,8,16", help="batch sizes to time ('' to skip)")
+    p.add_argument(
+        "--sweep-objects",
+        type=int,
+        default=8,
+        help="time the sweep on the parts of the first N objects (0: all; 5 sizes × 3 rounds)",
+    )
     p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)

@@ -8,6 +8,7 @@ frame. Placing the mesh back is retrieval's job (:mod:`worker.pipeline.retrieve`
 from __future__ import annotations
 
 import pathlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -27,6 +28,23 @@ class PartOutcome:
     @property
     def ok(self) -> bool:
         return self.mesh is not None
+
+
+def each_part(
+    batch: list[PointCloud], seed: int, make: Callable[[PointCloud, int], MeshData]
+) -> list[PartOutcome]:
+    """``make(part, seed + index)`` for every part of a CPU generator's batch, in order.
+
+    One bad part never spoils the batch: whatever qhull, open3d or numpy raise for it
+    becomes that part's ``error``, and the loop goes on.
+    """
+    outcomes = []
+    for index, part in enumerate(batch):
+        try:
+            outcomes.append(PartOutcome(mesh=make(part, seed + index)))
+        except Exception as exc:
+            outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
+    return outcomes
 
 
 class Generator(Protocol):

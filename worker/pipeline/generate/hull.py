@@ -18,7 +18,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import ConvexHull, QhullError
 
-from worker.pipeline.generate import HullConfig, PartOutcome
+from worker.pipeline.generate import HullConfig, PartOutcome, each_part
 from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
@@ -153,6 +153,18 @@ def fit_box(vertices: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     return out
 
 
+def part_meta(centre: FloatArray, scale: float, points: int, thickened: bool) -> dict[str, float]:
+    """What a CPU generator records on a part mesh: its normalization and input size."""
+    return {
+        "center_x": float(centre[0]),
+        "center_y": float(centre[1]),
+        "center_z": float(centre[2]),
+        "scale": scale,
+        "points": float(points),
+        "thickened": float(thickened),
+    }
+
+
 def hull_part(points: FloatArray, budget: int, seed: int) -> MeshData:
     """The normalized-frame hull mesh of one part. points : (n,3) float in the world frame.
 
@@ -169,14 +181,7 @@ def hull_part(points: FloatArray, budget: int, seed: int) -> MeshData:
     return MeshData(
         vertices=np.ascontiguousarray(vertices),
         faces=np.ascontiguousarray(faces, dtype=np.int64),
-        meta={
-            "center_x": float(centre[0]),
-            "center_y": float(centre[1]),
-            "center_z": float(centre[2]),
-            "scale": scale,
-            "points": float(len(points)),
-            "thickened": float(thickened),
-        },
+        meta=part_meta(centre, scale, len(points), thickened),
     )
 
 
@@ -190,14 +195,5 @@ class HullGenerator:
 
     def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
         """One outcome per part, same order; a failing part gets ``error`` and no mesh."""
-        outcomes = []
-        for index, part in enumerate(batch):
-            try:
-                mesh = hull_part(part.points, self.config.face_budget, seed + index)
-            # One bad part must never spoil the batch: whatever qhull, open3d or numpy raise
-            # for it becomes that part's error, and the loop goes on.
-            except Exception as exc:
-                outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
-            else:
-                outcomes.append(PartOutcome(mesh=mesh))
-        return outcomes
+        budget = self.config.face_budget
+        return each_part(batch, seed, lambda part, s: hull_part(part.points, budget, s))

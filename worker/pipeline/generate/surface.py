@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from worker.pipeline.generate import AutoConfig, PartOutcome, SurfaceConfig, WrapConfig
+from worker.pipeline.generate import AutoConfig, PartOutcome, SurfaceConfig, WrapConfig, each_part
 from worker.pipeline.generate.hull import fit_box, hull_part, normalize
 from worker.pipeline.generate.wrap import wrap_part
 from worker.pipeline.sampling import sample_mesh
@@ -112,13 +112,7 @@ class SurfaceGenerator:
         return MeshData(fallback.vertices, fallback.faces, {**fallback.meta, "poisson": 0.0})
 
     def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        outcomes = []
-        for index, part in enumerate(batch):
-            try:
-                outcomes.append(PartOutcome(mesh=self.one(part, seed + index)))
-            except Exception as exc:  # one bad part never spoils the batch
-                outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
-        return outcomes
+        return each_part(batch, seed, self.one)
 
 
 class AutoGenerator:
@@ -129,18 +123,12 @@ class AutoGenerator:
         self.surface = SurfaceGenerator(SurfaceConfig(face_budget=config.face_budget))
         self.wrap = WrapConfig(face_budget=min(config.face_budget, WrapConfig().face_budget))
 
+    def one(self, part: PointCloud, seed: int) -> MeshData:
+        if part_concavity(part.points, np.random.default_rng(seed)) <= self.config.concavity:
+            return hull_part(part.points, self.config.face_budget, seed)
+        if self.config.concave == "wrap":
+            return wrap_part(part.points, part.normals, self.wrap, seed)
+        return self.surface.one(part, seed)
+
     def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        outcomes = []
-        for index, part in enumerate(batch):
-            try:
-                rng = np.random.default_rng(seed + index)
-                if part_concavity(part.points, rng) <= self.config.concavity:
-                    mesh = hull_part(part.points, self.config.face_budget, seed + index)
-                elif self.config.concave == "wrap":
-                    mesh = wrap_part(part.points, part.normals, self.wrap, seed + index)
-                else:
-                    mesh = self.surface.one(part, seed + index)
-                outcomes.append(PartOutcome(mesh=mesh))
-            except Exception as exc:  # one bad part never spoils the batch
-                outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
-        return outcomes
+        return each_part(batch, seed, self.one)

@@ -30,8 +30,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from worker.pipeline.generate import PartOutcome, WrapConfig
-from worker.pipeline.generate.hull import _hull, _solid_points, fit_box, normalize
+from worker.pipeline.generate import PartOutcome, WrapConfig, each_part
+from worker.pipeline.generate.hull import _hull, _solid_points, fit_box, normalize, part_meta
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
 NORMALIZATION = "aabb_center_max_abs_unit"
@@ -164,15 +164,7 @@ def wrap_part(
     return MeshData(
         np.ascontiguousarray(vertices),
         np.ascontiguousarray(faces),
-        meta={
-            "center_x": float(centre[0]),
-            "center_y": float(centre[1]),
-            "center_z": float(centre[2]),
-            "scale": scale,
-            "points": float(len(points)),
-            "thickened": float(thickened),
-            "wrapped": 1.0,
-        },
+        meta={**part_meta(centre, scale, len(points), thickened), "wrapped": 1.0},
     )
 
 
@@ -186,12 +178,6 @@ class WrapGenerator:
 
     def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
         """One outcome per part, same order; a failing part gets ``error`` and no mesh."""
-        outcomes = []
-        for index, part in enumerate(batch):
-            try:
-                mesh = wrap_part(part.points, part.normals, self.config, seed + index)
-            except Exception as exc:  # one bad part never spoils the batch
-                outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
-            else:
-                outcomes.append(PartOutcome(mesh=mesh))
-        return outcomes
+        return each_part(
+            batch, seed, lambda part, s: wrap_part(part.points, part.normals, self.config, s)
+        )
