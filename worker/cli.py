@@ -305,8 +305,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except (ValueError, MeshragError) as exc:
             print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
     sizes = [int(s) for s in args.sweep.split(",") if s.strip()]
+    swept = paths[: args.sweep_objects] if args.sweep_objects > 0 else paths
     if sizes:
-        swept = paths[: args.sweep_objects] if args.sweep_objects > 0 else paths
         report.sweep = batch_sweep(
             swept,
             sizes,
@@ -316,8 +316,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             generator=args.generator,
         )
     if args.plot and report.sweep:
-        n_swept = min(len(paths), args.sweep_objects) if args.sweep_objects > 0 else len(paths)
-        plot_sweep(report.sweep, Path(args.plot), title=f"{args.generator}: {n_swept} objects")
+        plot_sweep(report.sweep, Path(args.plot), title=f"{args.generator}: {len(swept)} objects")
     if args.json:
         Path(args.json).write_text(report.to_json())
     markdown = report.to_markdown()

@@ -58,9 +58,7 @@ _PART_PLY_HEADER = (
     "element face {f}\nproperty list uchar int vertex_indices\nend_header\n"
 )
 _PART_PLY_RE = re.compile(
-    rb"ply\nformat binary_little_endian 1.0\ncomment meshrag part\n"
-    rb"element vertex (\d+)\nproperty double x\nproperty double y\nproperty double z\n"
-    rb"element face (\d+)\nproperty list uchar int vertex_indices\nend_header\n"
+    re.escape(_PART_PLY_HEADER).replace(r"\{v\}", r"(\d+)").replace(r"\{f\}", r"(\d+)").encode()
 )
 _FACE_ROW = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
 

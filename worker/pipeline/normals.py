@@ -10,7 +10,18 @@ import numpy as np
 
 from worker.pipeline.types import FloatArray, PointCloud
 
-__all__ = ["ensure_normals", "estimate_normals"]
+__all__ = ["ensure_normals", "estimate_normals", "plane_normals"]
+
+
+def plane_normals(hoods: FloatArray) -> FloatArray:
+    """Unoriented unit normals of the least-squares planes through neighbourhoods.
+
+    hoods : (n,k,3) float, k points each. Returns (n,3): per neighbourhood, the eigenvector
+    of its covariance with the least variance.
+    """
+    centred = hoods - hoods.mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    return np.ascontiguousarray(vecs[:, :, 0])  # ascending eigenvalues: column 0
 
 
 def estimate_normals(points: FloatArray, k: int = 16) -> FloatArray:

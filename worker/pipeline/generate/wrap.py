@@ -10,7 +10,8 @@ part is the segmenter's job.
 
 Per part, in the ``aabb_center_max_abs_unit`` frame (the hull generator's):
 
-1. the full convex hull of the points (``hull.hull_part`` with no face limit);
+1. the full convex hull of the points (flat parts thickened as ``hull`` does; their hull
+   already lies on their plane and skips steps 2 and 3);
 2. midpoint subdivision until no edge is longer than ``edge`` (normalized units), so a
    bridging face has vertices to move;
 3. ``rounds`` times, each vertex moves to the tangent plane of its ``neighbours`` nearest
@@ -32,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from worker.pipeline.generate import PartOutcome, WrapConfig, each_part
 from worker.pipeline.generate.hull import _hull, _solid_points, fit_box, normalize, part_meta
+from worker.pipeline.normals import plane_normals
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
 NORMALIZATION = "aabb_center_max_abs_unit"
@@ -109,12 +111,7 @@ def project_to_points(
         idx = idx.reshape(len(v), k)
         hood = points[idx]  # (v,k,3)
         centre = hood.mean(axis=1)
-        if normals is not None:
-            n = normals[idx].sum(axis=1)
-        else:
-            d = hood - centre[:, None, :]
-            _, vecs = np.linalg.eigh(np.einsum("vki,vkj->vij", d, d))
-            n = vecs[:, :, 0]
+        n = normals[idx].sum(axis=1) if normals is not None else plane_normals(hood)
         length = np.linalg.norm(n, axis=1, keepdims=True)
         n = np.where(length > 1e-12, n / np.maximum(length, 1e-12), 0.0)
         v -= np.einsum("vj,vj->v", v - centre, n)[:, None] * n

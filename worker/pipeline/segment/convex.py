@@ -40,6 +40,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, maxi
 from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from worker.pipeline.normals import plane_normals
 from worker.pipeline.sampling import farthest_point_indices
 from worker.pipeline.segment import ConvexConfig
 from worker.pipeline.types import FloatArray, IntArray, PointCloud
@@ -67,11 +68,7 @@ def estimate_normals(points: FloatArray, neighbours: Index) -> FloatArray:
     points : (n,3) float; neighbours : (n,k) int, each row the point's kNN (self excluded).
     Returns (n,3) float: the eigenvector of the local covariance with the least variance.
     """
-    hood = np.concatenate([points[:, None, :], points[neighbours]], axis=1)  # (n,k+1,3)
-    centred = hood - hood.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred)
-    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues; column 0 is the normal
-    return np.ascontiguousarray(vecs[:, :, 0])
+    return plane_normals(np.concatenate([points[:, None, :], points[neighbours]], axis=1))
 
 
 def crease_factor(
