@@ -22,7 +22,10 @@ FINISHED = tuple(s.value for s in JobState if s.finished)
 
 
 def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
-    """Remember blobs the database refers to: one INSERT … ON CONFLICT DO NOTHING."""
+    """Remember blobs the database refers to: one INSERT … ON CONFLICT DO NOTHING.
+
+    One statement whatever the count (an executemany), so its compiled form is cached.
+    """
     rows = {r.key: {"key": r.key, "size": r.size, "media_type": r.media_type} for r in refs}
     if not rows:
         return
@@ -30,11 +33,11 @@ def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
     if dialect == "postgresql":
         from sqlalchemy.dialects.postgresql import insert as pg_insert
 
-        session.execute(pg_insert(Blob).values(list(rows.values())).on_conflict_do_nothing())
+        session.execute(pg_insert(Blob).on_conflict_do_nothing(), list(rows.values()))
     elif dialect == "sqlite":
         from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 
-        session.execute(sqlite_insert(Blob).values(list(rows.values())).on_conflict_do_nothing())
+        session.execute(sqlite_insert(Blob).on_conflict_do_nothing(), list(rows.values()))
     else:
         for key, row in rows.items():
             if session.get(Blob, key) is None:

@@ -377,7 +377,6 @@ def finalize(
     if on_progress is not None:
         on_progress(Stage.store, 0.0)
     t0 = time.perf_counter()
-    mesh_ref = rt.blobs.put(glb, "model/gltf-binary")
     faces_total = sum(m.n_faces for m in placed)
     vertices_total = sum(len(m.vertices) for m in placed)
 
@@ -397,8 +396,9 @@ def finalize(
             parts=manifests,
         )
         data = json.dumps(manifest.model_dump(mode="json"), sort_keys=True).encode()
-        written.append(rt.blobs.put(data, "application/json"))
-        return mesh_ref, written[-1]
+        # one batch: the GLB and the manifest are flushed to disk together
+        written[:] = put_many(rt.blobs, [(glb, "model/gltf-binary"), (data, "application/json")])
+        return written[0], written[1]
 
     stage_seconds: dict[str, float] = {
         Stage.retrieve: sum(retrieve_seconds),
@@ -433,8 +433,8 @@ def finalize(
             version=version.number,
             version_id=version.id,
             parent_version=parent.number if parent else None,
-            mesh=mesh_ref,
-            manifest=written[-1],
+            mesh=written[0],
+            manifest=written[1],
             parts=len(placed),
             faces=faces_total,
             vertices=vertices_total,

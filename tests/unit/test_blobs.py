@@ -264,36 +264,72 @@ def test_local_crash_before_rename_leaves_no_blob_and_no_temp(
     assert store.get(key) == data
 
 
-def test_local_write_is_fsynced_before_rename(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize("syncfs", [True, False], ids=["syncfs", "fsync-fallback"])
+def test_local_write_is_flushed_before_rename_and_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, syncfs: bool
 ) -> None:
+    """Data reaches the disk before any rename, and the renames before put returns."""
     calls: list[str] = []
     real_fsync, real_replace = os.fsync, os.replace
     tmp_dirs: list[Path] = []
+    items = [(_bytes(12), "a/b"), (_bytes(13), "c/d"), (_bytes(14), "e/f")]
 
     def spy_fsync(fd: int) -> None:
-        calls.append("fsync")
+        calls.append("flush")
         real_fsync(fd)
+
+    def spy_syncfs(fd: int) -> int:
+        calls.append("flush")
+        real_fsync(fd)
+        return 0
 
     def spy_replace(src: Any, dst: Any) -> None:
         calls.append("replace")
         src_path, dst_path = Path(src), Path(dst)
         tmp_dirs.append(src_path.parent)
         assert src_path.parent == dst_path.parent, "temp file must be in the blob's directory"
-        assert src_path.read_bytes() == data, "temp file incomplete at rename time"
+        assert src_path.read_bytes() in {d for d, _ in items}, "temp file incomplete"
         real_replace(src, dst)
 
-    data = _bytes(12)
     store = LocalBlobStore(tmp_path / "blobs")
+    monkeypatch.setattr(blobs, "_SYNCFS", spy_syncfs if syncfs else False)
     monkeypatch.setattr(blobs.os, "fsync", spy_fsync)
     monkeypatch.setattr(blobs.os, "replace", spy_replace)
-    ref = store.put(data)
+    refs = blobs.put_many(store, items)
     monkeypatch.undo()
 
-    assert "replace" in calls
-    assert "fsync" in calls[: calls.index("replace")], f"no fsync before rename: {calls}"
-    assert tmp_dirs == [store.path_for(ref.key).parent]
-    assert store.get(ref) == data
+    first, last = calls.index("replace"), len(calls) - 1 - calls[::-1].index("replace")
+    assert calls.count("replace") == 3
+    assert "flush" in calls[:first], f"no flush before the renames: {calls}"
+    assert "flush" in calls[last:], f"no flush after the renames: {calls}"
+    if syncfs:  # one flush for the data, one for the directory entries
+        assert calls.count("flush") == 2, calls
+    assert tmp_dirs == [store.path_for(r.key).parent for r in refs]
+    assert [store.get(r) for r in refs] == [d for d, _ in items]
+    assert [r.media_type for r in refs] == ["a/b", "c/d", "e/f"]
+
+
+def test_local_put_many_failure_leaves_no_temp_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = tmp_path / "blobs"
+    store = LocalBlobStore(root)
+    real_replace = os.replace
+    renamed: list[str] = []
+
+    def second_fails(src: Any, dst: Any) -> None:
+        if renamed:
+            raise OSError("simulated full disk")
+        renamed.append(str(dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(blobs.os, "replace", second_fails)
+    with pytest.raises(OSError, match="full disk"):
+        store.put_many([(_bytes(20), "x/y"), (_bytes(21), "x/y"), (_bytes(22), "x/y")])
+    monkeypatch.undo()
+    # the first blob is whole under its key; the others left nothing, not even temp files
+    assert _files_under(root) == [Path(renamed[0])]
+    assert store.get(_sha(_bytes(20))) == _bytes(20)
 
 
 # --- blob_store_from_url -----------------------------------------------------------------
