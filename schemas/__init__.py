@@ -16,18 +16,28 @@ from schemas.errors import (
     UnknownPlugin,
 )
 from schemas.jobs import JobEvent, JobResult, JobState, JobStatus, Stage
-from schemas.prompts import PointCloudPrompt, Prompt
+from schemas.prompts import (
+    CameraSpec,
+    ImagePrompt,
+    ImageViewRef,
+    PointCloudPrompt,
+    Prompt,
+    TextPrompt,
+)
 from schemas.requests import GenerateRequest
 from schemas.results import AssetInfo, PartManifest, VersionInfo, VersionManifest
 
 __all__ = [
     "AssetInfo",
     "BlobRef",
+    "CameraSpec",
     "Conflict",
     "ErrorCode",
     "ErrorInfo",
     "GenerateRequest",
     "GenerationFailed",
+    "ImagePrompt",
+    "ImageViewRef",
     "InvalidPrompt",
     "InvalidRequest",
     "JobEvent",
@@ -40,6 +50,7 @@ __all__ = [
     "PointCloudPrompt",
     "Prompt",
     "Stage",
+    "TextPrompt",
     "UnknownPlugin",
     "VersionInfo",
     "VersionManifest",

@@ -28,6 +28,7 @@ class Stage(StrEnum):
     """Stage names, in job order. ``stage_seconds`` keys are these values."""
 
     load = "load"
+    lift = "lift"
     segment = "segment"
     generate = "generate"
     retrieve = "retrieve"

@@ -31,6 +31,14 @@ class GenerateRequest(BaseModel):
     segmenter_config: dict[str, Any] = Field(default_factory=dict)
     generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
     generator_config: dict[str, Any] = Field(default_factory=dict)
+    lifter: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=64,
+        description="image/text prompts: the lifter (default visual_hull for images, "
+        "text_library for text); not allowed for point-cloud prompts",
+    )
+    lifter_config: dict[str, Any] = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64, description="parts per generation task")
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
@@ -41,4 +49,6 @@ class GenerateRequest(BaseModel):
     def _one_asset_selector(self) -> GenerateRequest:
         if self.asset_id is not None and self.asset_name is not None:
             raise ValueError("give asset_id (existing asset) or asset_name (new asset), not both")
+        if self.prompt.kind == "point_cloud" and (self.lifter is not None or self.lifter_config):
+            raise ValueError("a point-cloud prompt is not lifted: drop lifter/lifter_config")
         return self

@@ -33,7 +33,20 @@ class VersionManifest(BaseModel):
     segmenter: str
     generator: str
     seed: int
-    prompt: BlobRef | None = None
+    prompt: BlobRef | None = Field(
+        default=None,
+        description="the prompt: the cloud or mesh file; for image and text prompts the "
+        "prompt's JSON (image views name their own blobs)",
+    )
+    prompt_kind: str = "point_cloud"
+    images: list[BlobRef] = Field(default_factory=list, description="image prompts' views")
+    lifter: str | None = None
+    structure: BlobRef | None = Field(
+        default=None, description="image/text prompts: the sparse voxel structure (.npz)"
+    )
+    cloud: BlobRef | None = Field(
+        default=None, description="image/text prompts: the cloud sampled from the structure"
+    )
     segmentation: BlobRef | None = None
     parts: list[PartManifest]
 

@@ -107,6 +107,8 @@ class Job(Base):
         Uuid, ForeignKey("asset_versions.id", use_alter=True, name="fk_jobs_base_version")
     )
     segmentation_key: Mapped[str | None] = mapped_column(String(64))
+    #: image/text prompts: {"lifter", "prompt", "images", "structure", "cloud", "meta"}
+    lift: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()

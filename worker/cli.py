@@ -24,14 +24,49 @@ def _client(settings: Settings) -> Any:
     return Client(settings)
 
 
+def _image_arg(spec: str) -> tuple[str, str | None]:
+    """``PATH[:VIEW]`` -> (path, view or None). A path that itself has a colon keeps it
+    unless what follows the last colon is a view label."""
+    from schemas.prompts import VIEW_LABELS
+
+    path, sep, view = spec.rpartition(":")
+    if sep and view in VIEW_LABELS:
+        return path, view
+    if sep and "/" not in view and "." not in view:
+        raise InvalidRequest(
+            f"--image {spec}: unknown view {view!r}; known views: {', '.join(VIEW_LABELS)}"
+        )
+    return spec, None
+
+
+def _prompt(args: argparse.Namespace, client: Any) -> tuple[Any, str]:
+    """(the prompt to submit, a default asset name) from PROMPT, --image … or --text."""
+    given = [bool(args.prompt), bool(args.image), args.text is not None]
+    if sum(given) != 1:
+        raise InvalidRequest("give one prompt: a PROMPT file, --image PATH[:VIEW] …, or --text")
+    if args.image:
+        views = []
+        for spec in args.image:
+            path, view = _image_arg(spec)
+            views.append(client.upload_image(path, view=view))
+        return client.image_prompt(views, sample_points=args.points), Path(views[0].filename).stem
+    if args.text is not None:
+        prompt = client.text_prompt(args.text, sample_points=args.points)
+        return prompt, " ".join(prompt.text.split()[:6])[:200]
+    return client.upload_prompt(args.prompt, sample_points=args.points), Path(args.prompt).stem
+
+
 def _request(args: argparse.Namespace, client: Any) -> Any:
     from schemas.requests import GenerateRequest
 
-    prompt = client.upload_prompt(args.prompt, sample_points=args.points)
+    prompt, default_name = _prompt(args, client)
+    lifter_config = _json_option(args.lifter_config, "--lifter-config") or {}
     return GenerateRequest(
         prompt=prompt,
         asset_id=uuid.UUID(args.asset) if args.asset else None,
-        asset_name=None if args.asset else (args.name or Path(args.prompt).stem),
+        asset_name=None if args.asset else (args.name or default_name),
+        lifter=args.lifter,
+        lifter_config=lifter_config,
         segmenter=args.segmenter,
         generator=args.generator,
         batch_size=args.batch_size,
@@ -300,6 +335,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                     labels_dir=labels if labels.is_dir() else None,
                     segmenter_config=seg_config,
                     generator_config=gen_config,
+                    lift=not args.no_lift,
                 )
             )
         except (ValueError, MeshragError) as exc:
@@ -326,11 +362,89 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render_outputs(out: str | None, stem: str, keys: list[str]) -> list[Path]:
+    """One PNG path per view: ``--out`` is the file for a single view, else a folder (an
+    existing one, or a path ending in ``/``) or a prefix; default ``./STEM-VIEW.png``."""
+    if out and len(keys) == 1 and out.lower().endswith(".png") and not Path(out).is_dir():
+        return [Path(out)]
+    if out and (out.endswith(("/", "\\")) or Path(out).is_dir()):
+        return [Path(out) / f"{stem}-{key}.png" for key in keys]
+    prefix = (out[: -len(".png")] if out.lower().endswith(".png") else out) if out else stem
+    return [Path(f"{prefix}-{key}.png") for key in keys]
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from worker.evaluate import load_mesh
+    from worker.pipeline.cameras import VIEWS
+    from worker.pipeline.render import render_views, to_png
+
+    views: list[str | tuple[float, float]] = list(args.view or [])
+    unknown = [v for v in views if v not in VIEWS]
+    if unknown:
+        print(
+            f"meshrag: unknown view(s) {', '.join(map(str, unknown))}; known: {', '.join(VIEWS)}",
+            file=sys.stderr,
+        )
+        return 2
+    if args.azimuth is not None or args.elevation is not None:
+        views.append((args.azimuth or 0.0, args.elevation or 0.0))
+    views = list(dict.fromkeys(views))  # a repeated view is written once
+    if args.size < 1:
+        print(f"meshrag: --size must be positive, got {args.size}", file=sys.stderr)
+        return 2
+    path = Path(args.mesh)
+    if not path.is_file():
+        print(f"meshrag: no such mesh file: {path}", file=sys.stderr)
+        return 2
+    try:
+        mesh = load_mesh(path)
+    except Exception as exc:  # trimesh raises many kinds for files it cannot read
+        why = " ".join(str(exc).split()) or type(exc).__name__  # one line
+        print(f"meshrag: cannot read {path} as a mesh: {why}", file=sys.stderr)
+        return 2
+    try:
+        rendered = render_views(
+            mesh,
+            views or ("front", "top", "left"),
+            size=args.size,
+            projection=args.projection,
+            mode=args.mode,
+        )
+    except ValueError as exc:
+        print(f"meshrag: cannot render {path}: {exc}", file=sys.stderr)
+        return 2
+    for target, (image, _) in zip(
+        _render_outputs(args.out, path.stem, list(rendered)), rendered.values(), strict=True
+    ):
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(to_png(image))
+        print(target.resolve())
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     from schemas import json_schema
 
     print(json.dumps(json_schema(), indent=2, sort_keys=True))
     return 0
+
+
+def _prompt_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "prompt",
+        nargs="?",
+        help="point cloud (PLY/XYZ/TXT/NPY/NPZ) or mesh (OBJ/PLY/STL/OFF/GLB)",
+    )
+    p.add_argument(
+        "--image",
+        action="append",
+        metavar="PATH[:VIEW]",
+        help="an image view (PNG/JPEG/WebP); VIEW is front, back, left, right, top, bottom or "
+        "unknown (default); repeat for up to 8 views",
+    )
+    p.add_argument("--text", help="a text prompt (up to 1,000 characters)")
+    p.add_argument("--lifter", help="image/text lifter (default: visual_hull, text_library)")
+    p.add_argument("--lifter-config", help="JSON, e.g. '{\"resolution\": 64}'")
 
 
 def _job_options(p: argparse.ArgumentParser) -> None:
@@ -352,7 +466,7 @@ def parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("generate", help="run a job in-process and write the mesh")
-    p.add_argument("prompt", help="point cloud (PLY/XYZ/TXT/NPY/NPZ) or mesh (OBJ/PLY/STL/OFF/GLB)")
+    _prompt_options(p)
     p.add_argument("--out", help="write the version here (.glb, .obj or .ply)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _job_options(p)
@@ -363,10 +477,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="default: ./meshrag-demo.glb")
     p.add_argument("--quiet", action="store_true")
     _job_options(p)
-    p.set_defaults(func=cmd_demo, prompt=None)
+    p.set_defaults(
+        func=cmd_demo, prompt=None, image=None, text=None, lifter=None, lifter_config=None
+    )
 
     p = sub.add_parser("submit", help="enqueue a job on the broker; prints the job id at once")
-    p.add_argument("prompt")
+    _prompt_options(p)
     _job_options(p)
     p.set_defaults(func=cmd_submit)
 
@@ -419,8 +535,28 @@ def parser() -> argparse.ArgumentParser:
         help="time the sweep on the parts of the first N objects (0: all; 5 sizes × 3 rounds)",
     )
     p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
+    p.add_argument(
+        "--no-lift", action="store_true", help="skip scoring the image lift (three views, one)"
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("render", help="render a mesh file to PNGs (one per view)")
+    p.add_argument("mesh", help="a mesh file (obj, ply, stl, off, glb); it is normalized first")
+    p.add_argument(
+        "--view",
+        action="append",
+        help="front, back, left, right, top or bottom (repeatable; default: front, top, left)",
+    )
+    p.add_argument("--azimuth", type=float, help="a view at these angles too (degrees)")
+    p.add_argument("--elevation", type=float)
+    p.add_argument("--mode", default="shaded", choices=["shaded", "silhouette", "depth"])
+    p.add_argument("--size", type=int, default=512, help="image width and height in pixels")
+    p.add_argument("--projection", default="orthographic", choices=["orthographic", "perspective"])
+    p.add_argument(
+        "--out", help="the PNG for one view, else a folder or a prefix (default: ./STEM-VIEW.png)"
+    )
+    p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the wire contract")
     p.set_defaults(func=cmd_schema)

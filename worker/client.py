@@ -20,7 +20,14 @@ from sqlalchemy.exc import IntegrityError
 from schemas.blobs import BlobRef
 from schemas.errors import ErrorCode, ErrorInfo, InvalidPrompt, InvalidRequest, NotFound
 from schemas.jobs import JobResult, JobState, JobStatus
-from schemas.prompts import PointCloudPrompt
+from schemas.prompts import (
+    VIEW_LABELS,
+    CameraSpec,
+    ImagePrompt,
+    ImageViewRef,
+    PointCloudPrompt,
+    TextPrompt,
+)
 from schemas.requests import GenerateRequest
 from schemas.results import AssetInfo, VersionInfo, VersionManifest
 from storage import repo
@@ -38,6 +45,15 @@ def _utc(t: datetime) -> datetime:
 def _request_hash(request: GenerateRequest) -> str:
     payload = request.model_dump(mode="json", exclude={"idempotency_key"})
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def _first_error(exc: ValueError) -> str:
+    """A pydantic error's first message, without its URL boilerplate."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        first = errors()[0]
+        return str(first.get("msg", exc)).removeprefix("Value error, ")
+    return str(exc)
 
 
 class Client:
@@ -64,18 +80,8 @@ class Client:
                 raise InvalidPrompt("a prompt given as bytes needs a filename (for its format)")
             data, name = source, filename
         else:
-            path = Path(source)
-            if path.is_dir():
-                raise InvalidPrompt(f"{path} is a directory, not a point-cloud or mesh file")
-            if not path.exists():
-                raise InvalidPrompt(f"{path} does not exist")
-            name = filename or path.name
-            size = path.stat().st_size
-            if size > self.settings.max_prompt_bytes:
-                raise InvalidPrompt(
-                    f"{path} is {size} bytes; the limit is {self.settings.max_prompt_bytes}"
-                )
-            data = path.read_bytes()
+            data = self._read_upload(Path(source), "a point-cloud or mesh file")
+            name = filename or Path(source).name
         fmt = detect_format(name)
         prompt = PointCloudPrompt(
             blob=BlobRef(key="0" * 64, size=len(data)),
@@ -87,6 +93,101 @@ class Client:
         ref = put_blob(self.rt, data, "application/octet-stream")
         self._validated.add((ref.key, fmt))
         return prompt.model_copy(update={"blob": ref})
+
+    def upload_image(
+        self,
+        source: str | Path | bytes,
+        *,
+        view: str | None = None,
+        camera: CameraSpec | dict[str, Any] | None = None,
+        filename: str | None = None,
+    ) -> ImageViewRef:
+        """Check an image (PNG, JPEG or WebP; decoded fully, within the limits) and store it.
+
+        Returns one view for an :class:`ImagePrompt`: give a ``view`` label (front, back,
+        left, right, top, bottom, unknown) or an explicit ``camera``; neither means unknown.
+        """
+        if view is not None and view not in VIEW_LABELS:
+            raise InvalidPrompt(f"unknown view {view!r}; known views: {', '.join(VIEW_LABELS)}")
+        if isinstance(source, bytes):
+            data, name = source, filename or "image"
+        else:
+            data, name = self._read_upload(Path(source), "an image"), filename or Path(source).name
+        self._check_image(data, name)
+        ref = put_blob(self.rt, data, "application/octet-stream")
+        self._validated.add((ref.key, "image"))
+        try:
+            spec = CameraSpec.model_validate(camera) if isinstance(camera, dict) else camera
+            return ImageViewRef(blob=ref, view=view, camera=spec, filename=name)  # type: ignore[arg-type]
+        except ValueError as exc:
+            raise InvalidPrompt(f"{name}: {exc}") from exc
+
+    def image_prompt(self, views: list[ImageViewRef], *, sample_points: int = 8192) -> ImagePrompt:
+        """An image prompt from uploaded views (1 to 8), with a clear error otherwise."""
+        try:
+            return ImagePrompt(views=views, sample_points=sample_points)
+        except ValueError as exc:
+            raise InvalidPrompt(_first_error(exc)) from exc
+
+    @staticmethod
+    def text_prompt(text: str, *, sample_points: int = 8192) -> TextPrompt:
+        """A text prompt (1 to 1,000 characters), with a clear error otherwise."""
+        try:
+            return TextPrompt(text=text, sample_points=sample_points)
+        except ValueError as exc:
+            raise InvalidPrompt(_first_error(exc)) from exc
+
+    def _check_image(self, data: bytes, name: str) -> None:
+        from worker.pipeline.lift.images import ImageLimits, read_image
+
+        try:
+            read_image(data, ImageLimits(max_bytes=self.settings.max_prompt_bytes), name=name)
+        except ValueError as exc:
+            raise InvalidPrompt(str(exc)) from exc
+
+    def _validate_lift(self, request: GenerateRequest) -> None:
+        """Image/text prompts: the lifter exists, takes this kind, its config parses; the
+        images are stored and decode; a text the template library cannot match is refused."""
+        from worker.pipeline.lift import lifter_for
+
+        prompt = request.prompt
+        assert isinstance(prompt, ImagePrompt | TextPrompt)
+        spec = lifter_for(prompt.kind, request.lifter)
+        spec.parse_config(request.lifter_config)
+        if isinstance(prompt, ImagePrompt):
+            for n, view in enumerate(prompt.views):
+                if (view.blob.key, "image") in self._validated:
+                    continue
+                try:
+                    data = self.rt.blobs.get(view.blob)
+                except NotFound as exc:
+                    raise InvalidPrompt(
+                        f"view {n + 1}: image blob {view.blob.key} is not stored; "
+                        "upload it with upload_image first"
+                    ) from exc
+                self._check_image(data, view.filename or f"view {n + 1}")
+                self._validated.add((view.blob.key, "image"))
+        elif spec.name == "text_library":
+            from worker.pipeline.lift.text_library import rank
+
+            if not any(m.score > 0 for m in rank(prompt.text)):
+                raise InvalidPrompt(
+                    f"no template of the text library matches {prompt.text[:60]!r}; "
+                    "name an object (chair, table, mug, car, lamp, ...)"
+                )
+
+    def _read_upload(self, path: Path, what: str) -> bytes:
+        """A prompt file's bytes, or InvalidPrompt naming why not (missing, folder, too big)."""
+        if path.is_dir():
+            raise InvalidPrompt(f"{path} is a directory, not {what}")
+        if not path.exists():
+            raise InvalidPrompt(f"{path} does not exist")
+        size = path.stat().st_size
+        if size > self.settings.max_prompt_bytes:
+            raise InvalidPrompt(
+                f"{path} is {size} bytes; the limit is {self.settings.max_prompt_bytes}"
+            )
+        return path.read_bytes()
 
     def _validate_prompt_bytes(self, data: bytes, prompt: PointCloudPrompt, seed: int = 0) -> None:
         from worker.pipeline.io import CloudLimits, read_prompt
@@ -116,7 +217,9 @@ class Client:
         for registry, name, config in registries:
             registry.get(name).parse_config(config)
         prompt = request.prompt
-        if (prompt.blob.key, prompt.format) not in self._validated:
+        if not isinstance(prompt, PointCloudPrompt):
+            self._validate_lift(request)
+        elif (prompt.blob.key, prompt.format) not in self._validated:
             try:
                 data = self.rt.blobs.get(prompt.blob)
             except NotFound as exc:

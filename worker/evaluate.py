@@ -7,6 +7,13 @@ the baseline of the paper's Table 1. Also a stage ablation like its Table 3 (gen
 unaligned, after the coarse box step, after ICP) and a batch-size sweep of generation time
 like its Figure 4. Where ``part-labels/<stem>.ply`` exists (colour = ground-truth part),
 segmentation is scored by mean best-match IoU both ways.
+
+The image lift is scored too (:func:`evaluate_lift`): orthographic front, top and left
+views rendered from the mesh (as PNGs, decoded as a user's upload would be) are lifted at
+64³ with the default image lifter, and the cloud sampled from the result is scored by
+F-score@0.05 against the mesh, with the three views and with the front view alone. Named
+views carry no absolute scale, so both clouds are normalized by their own bounding box
+(centre at origin, longest side 1) before scoring.
 """
 
 from __future__ import annotations
@@ -101,6 +108,7 @@ class ObjectReport:
     generator_calls: int
     segmentation: dict[str, float] | None = None
     retrieve_ms_per_part: float = 0.0
+    lift: dict[str, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return self.__dict__.copy()
@@ -119,6 +127,7 @@ class EvalReport:
 
     def summary(self) -> dict[str, Any]:
         objs = self.objects
+        lifted = [o.lift for o in objs if o.lift]
         per_object_s = [sum(o.seconds.values()) for o in objs]
         return {
             "objects": len(objs),
@@ -148,6 +157,22 @@ class EvalReport:
             if any(o.segmentation for o in objs)
             else None,
             "batch_sweep_seconds": self.sweep,
+            "lift": {
+                "f_score_005_three_views": float(
+                    np.mean([x["f_score_005_three_views"] for x in lifted])
+                ),
+                "f_score_005_front_view": float(
+                    np.mean([x["f_score_005_front_view"] for x in lifted])
+                ),
+                "median_seconds_three_views": statistics.median(
+                    x["seconds_three_views"] for x in lifted
+                ),
+                "median_seconds_front_view": statistics.median(
+                    x["seconds_front_view"] for x in lifted
+                ),
+            }
+            if lifted
+            else None,
         }
 
     def to_json(self) -> str:
@@ -197,6 +222,16 @@ class EvalReport:
                 f"{s['segmentation']['iou_gt_to_pred']:.3f}, pred→GT "
                 f"{s['segmentation']['iou_pred_to_gt']:.3f}"
             )
+        if s["lift"]:
+            lift = s["lift"]
+            lines += [
+                "",
+                "Image lift at 64³ (visual_hull; clouds box-normalized), mean F-score@0.05: "
+                f"three views (front, top, left) {lift['f_score_005_three_views']:.3f}, "
+                f"front view alone {lift['f_score_005_front_view']:.3f}; median lift "
+                f"{lift['median_seconds_three_views']:.2f} s (three views), "
+                f"{lift['median_seconds_front_view']:.2f} s (one)",
+            ]
         if self.sweep:
             lines += ["", "| batch size | generation seconds |", "|---|---|"]
             lines += [f"| {b} | {t:.3f} |" for b, t in self.sweep.items()]
@@ -236,6 +271,45 @@ def _score(placed: Sequence[MeshData], gt: MeshData, samples: int, seed: int) ->
     }
 
 
+def _box_normalized(points: np.ndarray) -> np.ndarray:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    out: np.ndarray = (points - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-12)
+    return out
+
+
+def evaluate_lift(
+    gt: MeshData, *, seed: int = 0, samples: int = 30_000, size: int = 256, resolution: int = 64
+) -> dict[str, float]:
+    """F-score@0.05 of the image lift from three views and from the front view alone.
+
+    The views are rendered (``worker.pipeline.render``), encoded as PNG and lifted through
+    the same path as an uploaded image prompt (``views.lift``); seconds include decoding.
+    """
+    from schemas.blobs import BlobRef
+    from schemas.prompts import ImagePrompt, ImageViewRef
+    from worker.pipeline.lift.views import lift
+    from worker.pipeline.metrics import f_score
+    from worker.pipeline.render import render_views, to_png
+    from worker.pipeline.sampling import sample_mesh
+
+    rng = np.random.default_rng(seed)
+    gt_pts = _box_normalized(sample_mesh(gt, samples, rng)[0])
+    rendered = render_views(gt, ("front", "top", "left"), size=size)
+    pngs = {label: to_png(image) for label, (image, _) in rendered.items()}
+    out: dict[str, float] = {}
+    for name, labels in (("three_views", ("front", "top", "left")), ("front_view", ("front",))):
+        dummy = BlobRef(key="0" * 64, size=1)
+        prompt = ImagePrompt(views=[ImageViewRef(blob=dummy, view=v) for v in labels])  # type: ignore[arg-type]
+        t0 = time.perf_counter()
+        result = lift(
+            prompt, None, {"resolution": resolution}, seed, images=[pngs[v] for v in labels]
+        )
+        out[f"seconds_{name}"] = time.perf_counter() - t0
+        pred = sample_mesh(result.surface, samples, np.random.default_rng(seed))[0]
+        out[f"f_score_005_{name}"] = f_score(_box_normalized(pred), gt_pts, 0.05)
+    return out
+
+
 def evaluate_object(
     path: Path,
     *,
@@ -248,6 +322,7 @@ def evaluate_object(
     labels_dir: Path | None = None,
     segmenter_config: dict[str, Any] | None = None,
     generator_config: dict[str, Any] | None = None,
+    lift: bool = True,
 ) -> ObjectReport:
     from worker.pipeline.assemble import place
     from worker.pipeline.run import run_pipeline
@@ -310,6 +385,7 @@ def evaluate_object(
         generator_calls=result.generator_calls,
         segmentation=seg,
         retrieve_ms_per_part=1000 * seconds["retrieve"] / n_retrieved,
+        lift=evaluate_lift(gt, seed=seed, samples=samples) if lift else None,
     )
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from schemas.blobs import BlobRef
 from schemas.errors import ErrorCode, ErrorInfo, GenerationFailed, InvalidPrompt, MeshragError
 from schemas.jobs import JobResult, JobState, Stage
+from schemas.prompts import ImagePrompt, PointCloudPrompt, TextPrompt
 from schemas.requests import GenerateRequest
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
@@ -114,13 +115,30 @@ def plan(
         on_progress(Stage.load, 0.0)
     t0 = time.perf_counter()
     prompt = request.prompt
-    data = rt.blobs.get(prompt.blob)
-    limits = CloudLimits(max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes)
-    cloud = read_prompt(
-        data, prompt.format, sample_points=prompt.sample_points, seed=request.seed, limits=limits
-    )
-    cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
-    t_load = time.perf_counter() - t0
+    stage_seconds: dict[str, float] = {}
+    lift_record: dict[str, Any] | None = None
+    lift_refs: list[BlobRef] = []
+    if isinstance(prompt, PointCloudPrompt):
+        data = rt.blobs.get(prompt.blob)
+        limits = CloudLimits(
+            max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
+        )
+        cloud = read_prompt(
+            data,
+            prompt.format,
+            sample_points=prompt.sample_points,
+            seed=request.seed,
+            limits=limits,
+        )
+        cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+        stage_seconds[Stage.load] = time.perf_counter() - t0
+    else:
+        images = [rt.blobs.get(v.blob) for v in prompt.views] if prompt.kind == "image" else None
+        stage_seconds[Stage.load] = time.perf_counter() - t0
+        _progress(rt, job_id, Stage.lift, 0.0, on_progress)
+        t0 = time.perf_counter()
+        cloud, lift_record, lift_refs = _lift(rt, request, images)
+        stage_seconds[Stage.lift] = time.perf_counter() - t0
 
     _progress(rt, job_id, Stage.segment, 0.0, on_progress)
     t0 = time.perf_counter()
@@ -144,20 +162,67 @@ def plan(
         for i in members
     ]
     with rt.db.session() as s:
-        repo.record_blob(s, seg_ref)
+        repo.record_blobs(s, [seg_ref, *lift_refs])
         repo.add_parts(s, job_id, rows)
         repo.add_seconds(
             s,
             job_id,
-            stages={Stage.load: t_load, Stage.segment: t_segment},
+            stages={**stage_seconds, Stage.segment: t_segment},
             tasks={"plan": _since(started)},
             segmentation_key=seg_ref.key,
+            lift=lift_record,
             stage=Stage.generate.value,
             progress=0.0,
         )
     if on_progress is not None:
         on_progress(Stage.segment, 1.0)
     return list(range(len(batches)))
+
+
+def _lift(
+    rt: Runtime, request: GenerateRequest, images: list[bytes] | None
+) -> tuple[PointCloud, dict[str, Any], list[BlobRef]]:
+    """Lift an image or text prompt; store the prompt, the structure and the sampled cloud.
+
+    Returns (the prompt cloud, the job's ``lift`` record, the blobs written). A bad image
+    or a text the lifter cannot use is the prompt's fault: InvalidPrompt at stage lift.
+    """
+    from worker.pipeline.lift import lifter_for
+    from worker.pipeline.lift.images import ImageLimits
+    from worker.pipeline.lift.views import lift
+    from worker.pipeline.samples import sample_surface, write_ply
+    from worker.pipeline.stages import prepare_cloud
+
+    prompt = request.prompt
+    assert isinstance(prompt, ImagePrompt | TextPrompt)
+    lifter = lifter_for(prompt.kind, request.lifter).name
+    limits = ImageLimits(max_bytes=rt.settings.max_prompt_bytes)
+    try:
+        lifted = lift(prompt, lifter, request.lifter_config, request.seed, images, limits)
+    except ValueError as exc:
+        raise InvalidPrompt(str(exc), stage=Stage.lift) from exc
+    cloud = sample_surface(lifted.surface, prompt.sample_points, request.seed)
+    cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+    prompt_json = json.dumps(prompt.model_dump(mode="json"), sort_keys=True).encode()
+    prompt_ref, structure_ref, cloud_ref = put_many(
+        rt.blobs,
+        [
+            (prompt_json, "application/json"),
+            (lifted.structure.to_npz(), "application/x-npz"),
+            (write_ply(cloud), "application/x-ply"),
+        ],
+    )
+    record = {
+        "lifter": lifter,
+        "prompt": prompt_ref.model_dump(mode="json"),
+        "images": [v.blob.model_dump(mode="json") for v in getattr(prompt, "views", [])],
+        "structure": structure_ref.model_dump(mode="json"),
+        "cloud": cloud_ref.model_dump(mode="json"),
+        "resolution": lifted.structure.resolution,
+        "voxels": len(lifted.structure),
+        "meta": dict(lifted.meta),
+    }
+    return cloud, record, [prompt_ref, structure_ref, cloud_ref]
 
 
 # -- generate -----------------------------------------------------------------------------
@@ -317,6 +382,7 @@ def finalize(
             for p in repo.parts_of(s, job_id)
         ]
         seg_key = job.segmentation_key
+        lift_record = job.lift
         refs = repo.blob_refs(s, [p[4] for p in parts if p[4]] + ([seg_key] if seg_key else []))
         seg_ref = refs[seg_key] if seg_key else None
         repo.start_stage(s, job_id, Stage.retrieve, 0.0)
@@ -391,8 +457,8 @@ def finalize(
             segmenter=request.segmenter,
             generator=request.generator,
             seed=request.seed,
-            prompt=request.prompt.blob,
             segmentation=seg_ref,
+            **_manifest_prompt(request, lift_record),
             parts=manifests,
         )
         data = json.dumps(manifest.model_dump(mode="json"), sort_keys=True).encode()
@@ -444,6 +510,21 @@ def finalize(
     if on_progress is not None:
         on_progress(Stage.store, 1.0)
     return result
+
+
+def _manifest_prompt(request: GenerateRequest, lift: dict[str, Any] | None) -> dict[str, Any]:
+    """The manifest's prompt fields: the cloud's blob, or what the prompt was lifted to."""
+    prompt = request.prompt
+    if isinstance(prompt, PointCloudPrompt) or lift is None:
+        return {"prompt": getattr(prompt, "blob", None), "prompt_kind": prompt.kind}
+    return {
+        "prompt": BlobRef.model_validate(lift["prompt"]),
+        "prompt_kind": prompt.kind,
+        "images": [BlobRef.model_validate(b) for b in lift.get("images", [])],
+        "lifter": lift["lifter"],
+        "structure": BlobRef.model_validate(lift["structure"]),
+        "cloud": BlobRef.model_validate(lift["cloud"]),
+    }
 
 
 # -- failure ------------------------------------------------------------------------------

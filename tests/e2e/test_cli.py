@@ -125,3 +125,35 @@ def test_submit_without_a_broker_says_what_to_do(tmp_path: Path, chair_ply: Path
     proc = meshrag(tmp_path / "home", "submit", str(chair_ply), check=False)
     assert proc.returncode == 2
     assert "MESHRAG_BROKER_URL" in proc.stderr
+
+
+def test_render_then_generate_from_images_and_from_text(tmp_path: Path, chair_obj: Path) -> None:
+    home = tmp_path / "home"
+    renders = meshrag(home, "render", str(chair_obj), "--size", "160", "--out", f"{tmp_path}/")
+    paths = {Path(line).stem.rsplit("-", 1)[1]: line for line in renders.stdout.split()}
+    assert set(paths) == {"front", "top", "left"}
+    images = [a for view, path in paths.items() for a in ("--image", f"{path}:{view}")]
+    out = tmp_path / "from-images.glb"
+    summary = json.loads(
+        meshrag(home, "generate", *images, "--out", str(out), "--json", "--quiet").stdout
+    )
+    assert summary["version"] == 1 and summary["parts"] > 1 and "lift" in summary["stage_seconds"]
+    assert len(trimesh.load(out, file_type="glb").graph.nodes_geometry) == summary["parts"]
+    text = json.loads(meshrag(home, "generate", "--text", "a stool", "--json", "--quiet").stdout)
+    assert text["version"] == 1 and text["parts"] >= 1
+
+
+def test_bad_image_and_text_prompts_exit_2(tmp_path: Path, chair_ply: Path) -> None:
+    home = tmp_path / "home"
+    fake = tmp_path / "fake.png"
+    fake.write_text("not an image")
+    for args, message in (
+        (["--image", str(fake)], "not a PNG, JPEG or WebP"),
+        (["--image", f"{fake}:sideways"], "unknown view 'sideways'"),
+        (["--text", ""], "must not be empty"),
+        (["--text", "y" * 10_000], "at most 1000 characters"),
+        (["--text", "a chair", str(chair_ply)], "give one prompt"),
+    ):
+        proc = meshrag(home, "generate", *args, check=False)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert message in proc.stderr, (args, proc.stderr)

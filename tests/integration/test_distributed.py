@@ -176,3 +176,38 @@ def test_header_task_error_runs_the_error_callback(
     assert st.error is not None and seg_key in st.error.message
     with dclient.rt.db.session() as s:
         assert s.query(AssetVersion).filter(AssetVersion.job_id == job).count() == 0
+
+
+def test_image_and_text_jobs_run_distributed(dclient: Client, tmp_path: Path) -> None:
+    """The lift runs on the front worker; the version records prompt, structure and cloud."""
+    from worker.pipeline.lift.sparse import SparseStructure
+    from worker.pipeline.render import render_views, to_png
+    from worker.pipeline.samples import table
+
+    views = []
+    for label, (image, _) in render_views(table(0), ("front", "top", "left"), size=128).items():
+        path = tmp_path / f"table-{label}.png"
+        path.write_bytes(to_png(image))
+        views.append(dclient.upload_image(path, view=label))
+    image_job = dclient.submit(
+        GenerateRequest(prompt=dclient.image_prompt(views, sample_points=4096), seed=1)
+    )
+    text_job = dclient.submit(
+        GenerateRequest(prompt=dclient.text_prompt("a round table", sample_points=4096))
+    )
+    for job, kind, lifter in (
+        (image_job, "image", "visual_hull"),
+        (text_job, "text", "text_library"),
+    ):
+        st = dclient.wait(job, timeout=180)
+        assert st.state is JobState.succeeded, st.error
+        assert st.result is not None and st.result.parts >= 1 and "lift" in st.result.stage_seconds
+        manifest = dclient.manifest(st.result.asset_id, st.result.version)
+        assert (manifest.prompt_kind, manifest.lifter) == (kind, lifter)
+        assert manifest.structure is not None and manifest.cloud is not None
+        assert manifest.prompt is not None and dclient.rt.blobs.exists(manifest.prompt.key)
+        assert len(SparseStructure.from_npz(dclient.rt.blobs.get(manifest.structure))) > 0
+        assert dclient.rt.blobs.exists(manifest.cloud.key)
+    assert [b.key for b in dclient.manifest(dclient.status(image_job).asset_id, 1).images] == [  # type: ignore[arg-type]
+        v.blob.key for v in views
+    ]

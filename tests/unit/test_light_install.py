@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 
 def test_client_imports_no_torch_open3d_or_scipy() -> None:
@@ -21,6 +23,31 @@ def test_client_imports_no_torch_open3d_or_scipy() -> None:
     assert json.loads(out.stdout) == []
 
 
+def test_image_and_text_checks_at_submit_import_nothing_heavy(tmp_path: Path) -> None:
+    """Uploading and validating image and text prompts is client work: Pillow and numpy."""
+    code = (
+        "import io, sys, json\n"
+        "import numpy as np\n"
+        "from PIL import Image\n"
+        "from schemas import GenerateRequest\n"
+        "from worker.client import Client\n"
+        "buf = io.BytesIO()\n"
+        "Image.fromarray(np.full((16, 16, 4), 200, np.uint8)).save(buf, format='PNG')\n"
+        "c = Client()\n"
+        "view = c.upload_image(buf.getvalue(), view='front', filename='f.png')\n"
+        "c.validate(GenerateRequest(prompt=c.image_prompt([view])))\n"
+        "c.validate(GenerateRequest(prompt=c.text_prompt('a round table')))\n"
+        "print(json.dumps(sorted(m for m in ('torch', 'open3d', 'scipy', 'trimesh.creation')"
+        " if m in sys.modules)))\n"
+    )
+    env = {**os.environ, "MESHRAG_HOME": str(tmp_path)}
+    env.pop("MESHRAG_BROKER_URL", None)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
+    assert json.loads(out.stdout) == []
+
+
 def test_schema_command_prints_every_wire_model() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "worker.cli", "schema"], capture_output=True, text=True, check=True
@@ -33,5 +60,8 @@ def test_schema_command_prints_every_wire_model() -> None:
         "ErrorInfo",
         "VersionInfo",
         "PointCloudPrompt",
+        "ImagePrompt",
+        "TextPrompt",
+        "CameraSpec",
     ):
         assert name in defs

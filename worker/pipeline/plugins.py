@@ -1,11 +1,11 @@
-"""Explicit plugin registries for segmenters and generators.
+"""Explicit plugin registries for segmenters, generators and lifters.
 
 A registry maps a name to a :class:`PluginSpec`: a pydantic config class, what the plugin
 needs, and the dotted path of its implementation. Specs are light (no heavy imports), so the
 client can reject an unknown name or a bad config at submit time; the implementation module is
 imported only when a worker builds the plugin. Outside packages add plugins through the
-entry-point groups ``meshrag.segmenters`` and ``meshrag.generators``, each entry point naming a
-``PluginSpec``.
+entry-point groups ``meshrag.segmenters``, ``meshrag.generators`` and ``meshrag.lifters``,
+each entry point naming a ``PluginSpec``.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -32,6 +33,24 @@ def env_path(var: str) -> Path | None:
     return Path(value) if value else None
 
 
+@contextmanager
+def hub_offline() -> Iterator[None]:
+    """Hugging Face libraries may only read their local cache while upstream code runs
+    (weights are never downloaded): HF_HUB_OFFLINE and TRANSFORMERS_OFFLINE set, then
+    restored."""
+    names = ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
+    saved = {n: os.environ.get(n) for n in names}
+    os.environ.update(dict.fromkeys(names, "1"))
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 class PluginNeeds(BaseModel):
     """What a plugin declares about itself."""
 
@@ -40,6 +59,8 @@ class PluginNeeds(BaseModel):
     points: int | None = None
     normalization: str = "none"
     batch_size: int = 1
+    #: what a lifter takes (image, text); empty for segmenters and generators
+    inputs: list[Literal["image", "text"]] = []
 
 
 @dataclass(frozen=True)

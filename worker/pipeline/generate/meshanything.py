@@ -22,9 +22,6 @@ Meshes are returned in the ``aabb_center_max_abs_unit`` frame of the part's resa
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -39,6 +36,7 @@ from worker.pipeline.generate.autoregressive import (
     TokenMeshGenerator,
     TokenNetwork,
 )
+from worker.pipeline.plugins import hub_offline
 from worker.pipeline.types import FloatArray, IntArray
 
 PLUGIN = "meshanything_v2"
@@ -109,22 +107,6 @@ def architecture(**overrides: int | str) -> Architecture:
     return Architecture(**base)  # type: ignore[arg-type]
 
 
-@contextmanager
-def _offline() -> Iterator[None]:
-    """Hugging Face libraries may only read their local cache while upstream code runs."""
-    names = ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
-    saved = {n: os.environ.get(n) for n in names}
-    os.environ.update(dict.fromkeys(names, "1"))
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
-
-
 class UpstreamMeshAnything:
     """Adapter from upstream's ``MeshAnythingV2`` module to :class:`TokenNetwork`: the same
     steps as its ``forward`` (encode, project the prompt, ``transformer.generate``), minus
@@ -174,7 +156,7 @@ def _upstream_network(checkpoint: Checkpoint) -> UpstreamMeshAnything:
             f"works ({type(exc).__name__}: {exc})"
         ) from exc
     try:
-        with _offline():  # its constructor reads facebook/opt-350m's config: cache only
+        with hub_offline():  # its constructor reads facebook/opt-350m's config: cache only
             net = MeshAnythingV2()
         net.load_state_dict(checkpoint.state, strict=True)
     except Exception as exc:

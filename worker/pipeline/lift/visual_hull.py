@@ -1,0 +1,288 @@
+"""The CPU image lifter: silhouettes carved through a voxel grid (a visual hull).
+
+1. **Silhouettes.** From the alpha channel where the image has one (alpha ≥ the
+   threshold); otherwise the background is the median colour of the image border and a
+   pixel is the object when its colour is farther from it than the tolerance. Specks
+   (components under 0.05 % of the image) are dropped.
+2. **Cameras.** Named views and explicit cameras are *known*. Orthographic views without
+   a scale share one: the pixel size of the first view that states an ``ortho_scale``, else
+   an arbitrary common unit (the result is normalized anyway), and they share the image
+   centre as the world origin's image (see :mod:`worker.pipeline.cameras`).
+3. **Carving** (two or more known views that do not all look along one axis): each cell of
+   a grid over the visible region stays when its centre projects within half a cell's
+   footprint of the silhouette in every view (conservative, so legs a cell thin survive).
+   The carve runs twice: once over the whole visible region to find the object's box,
+   then at full resolution over the cube around that box.
+4. **Inflation** (a single view, views all along one axis, or a view of unknown camera,
+   taken as a front view): the silhouette gets depth from its distance field. With
+   ``round`` each pixel at distance D from the outline (R the largest D within about R of
+   it) spans ±√(D(2R − D)) in depth — a disc becomes a ball, a bar a rod; with ``extrude``
+   every pixel spans the same depth, the silhouette's smaller side. ``auto`` (the default)
+   extrudes when most of the outline runs along the image axes (chairs, tables, trucks,
+   boxes: made things, whose depth profile is a prism) and rounds otherwise (animals,
+   figures, vessels).
+
+The structure is returned in the normalized grid: the object's box centred, its longest
+side spanning the grid minus one cell each side. Everything is numpy + scipy.ndimage.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.pipeline.cameras import Camera
+from worker.pipeline.lift import ImageView, LiftResult, VisualHullConfig
+from worker.pipeline.lift.sparse import SparseStructure, surface_mesh
+from worker.pipeline.types import FloatArray
+
+Mask = NDArray[np.bool_]
+
+#: silhouettes are carved at most this many pixels a side (finer adds time, not accuracy,
+#: at a 64³ grid)
+WORK_SIDE = 256
+
+
+def silhouette(
+    rgba: NDArray[np.uint8], alpha_threshold: int = 128, background_tolerance: float = 0.08
+) -> Mask:
+    """rgba : (h,w,4) uint8 -> (h,w) bool, True on the object."""
+    from scipy import ndimage
+
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise ValueError(f"rgba must be (h,w,4), got {rgba.shape}")
+    alpha = rgba[..., 3]
+    if alpha.min() < 255:
+        mask = alpha >= alpha_threshold
+    else:
+        rgb = rgba[..., :3].astype(np.float64) / 255.0
+        border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
+        background = np.median(border, axis=0)
+        distance = np.linalg.norm(rgb - background, axis=-1) / math.sqrt(3)
+        mask = distance > background_tolerance
+    labels, n = ndimage.label(mask)
+    if n > 1:
+        sizes = np.bincount(labels.ravel(), minlength=n + 1)
+        keep = sizes >= max(1, int(0.0005 * mask.size))
+        keep[0] = False
+        mask = keep[labels]
+    return np.asarray(mask, dtype=bool)
+
+
+def _shrink(mask: Mask, camera: Camera) -> tuple[Mask, Camera]:
+    """The mask at most WORK_SIDE pixels a side (area-averaged), with its camera."""
+    h, w = mask.shape
+    factor = max(h, w) / WORK_SIDE
+    if factor <= 1.0:
+        return mask, camera
+    from PIL import Image
+
+    nw, nh = max(1, round(w / factor)), max(1, round(h / factor))
+    img = Image.fromarray(mask.astype(np.uint8) * 255, "L").resize((nw, nh), Image.Resampling.BOX)
+    return np.asarray(img) >= 128, camera.with_size(nw, nh)
+
+
+def shared_scale(cameras: list[Camera]) -> list[Camera]:
+    """Give orthographic cameras without a scale the prompt's common pixel size."""
+    pixel: float | None = None
+    for cam in cameras:
+        if cam.projection == "orthographic" and cam.ortho_scale is not None:
+            pixel = cam.ortho_scale / cam.height
+            break
+    if pixel is None:
+        pixel = 1.0 / max(c.height for c in cameras)
+    return [
+        replace(c, ortho_scale=pixel * c.height)
+        if c.projection == "orthographic" and c.ortho_scale is None
+        else c
+        for c in cameras
+    ]
+
+
+def _outside_distance(mask: Mask) -> FloatArray:
+    """(h,w) distance in pixels from each pixel to the silhouette (0 inside)."""
+    from scipy import ndimage
+
+    if not mask.any():
+        raise ValueError("a view shows no object (its silhouette is empty)")
+    out: FloatArray = ndimage.distance_transform_edt(~mask)
+    return out
+
+
+def carve(
+    masks: list[Mask], cameras: list[Camera], resolution: int, center: FloatArray, side: float
+) -> NDArray[np.bool_]:
+    """Cells of the cube (centre ``center``, edge ``side``) inside every silhouette.
+
+    masks : k × (h,w) bool; cameras : k cameras of those sizes. Returns (r,r,r) bool,
+    index (i,j,k) along world (x,y,z).
+    """
+    r = resolution
+    ticks = (np.arange(r) + 0.5) / r - 0.5
+    gx, gy, gz = np.meshgrid(ticks, ticks, ticks, indexing="ij")
+    pts = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1) * side + center
+    keep = np.ones(len(pts), dtype=bool)
+    half_diag = 0.5 * math.sqrt(3) * side / r
+    for mask, cam in zip(masks, cameras, strict=True):
+        dist = _outside_distance(mask)
+        idx = np.flatnonzero(keep)
+        px, depth = cam.project(pts[idx])
+        col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
+        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height) & (depth > 0)
+        reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
+        ok = np.zeros(len(idx), dtype=bool)
+        ok[inside] = dist[row[inside], col[inside]] <= reach[inside]
+        keep[idx[~ok]] = False
+    return keep.reshape(r, r, r)
+
+
+def _visible_half_extent(cam: Camera) -> float:
+    """Half the edge of a cube around the camera's centre that its image covers."""
+    aspect = max(cam.width / cam.height, 1.0)
+    if cam.projection == "orthographic":
+        assert cam.ortho_scale is not None
+        return 0.5 * cam.ortho_scale * aspect
+    return cam.distance * math.tan(math.radians(cam.fov_deg) / 2) * aspect
+
+
+def _box_of(occ: NDArray[np.bool_], center: FloatArray, side: float) -> tuple[FloatArray, float]:
+    """World box (centre, longest edge) of the occupied cells of a carve."""
+    r = occ.shape[0]
+    idx = np.argwhere(occ)
+    if not len(idx):
+        raise ValueError("the views' silhouettes do not intersect: nothing is left after carving")
+    lo = (idx.min(axis=0) / r - 0.5) * side + center
+    hi = ((idx.max(axis=0) + 1) / r - 0.5) * side + center
+    return (lo + hi) / 2, float((hi - lo).max())
+
+
+def _parallel(cameras: list[Camera]) -> bool:
+    dirs = np.array([c.basis()[2] for c in cameras])
+    return bool(np.all(np.abs(dirs @ dirs.T) > 0.99))
+
+
+def rectilinearity(mask: Mask) -> float:
+    """Share of the outline (weighted by edge strength) within 8° of the image axes."""
+    from scipy import ndimage
+
+    blurred = ndimage.gaussian_filter(mask.astype(np.float64), 1.0)
+    gx, gy = ndimage.sobel(blurred, 1), ndimage.sobel(blurred, 0)
+    mag = np.hypot(gx, gy)
+    if mag.max() <= 0:
+        return 0.0
+    edge = mag > 0.1 * mag.max()
+    theta = np.arctan2(gy[edge], gx[edge])
+    aligned = np.minimum(np.abs(np.sin(theta)), np.abs(np.cos(theta))) < math.sin(math.radians(8))
+    w = mag[edge]
+    return float((w * aligned).sum() / w.sum())
+
+
+def inflate(mask: Mask, camera: Camera, resolution: int, mode: str = "round") -> NDArray[np.bool_]:
+    """One view's silhouette given depth -> (r,r,r) bool in the normalized grid.
+
+    The view is taken as orthographic; the grid is laid out so the silhouette's box (and
+    the depth the inflation gives it) fills it, longest side spanning ``r − 2`` cells.
+    """
+    from scipy import ndimage
+
+    rows, cols = np.nonzero(mask)
+    if not len(rows):
+        raise ValueError("the view shows no object (its silhouette is empty)")
+    crop = mask[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+    inner: FloatArray = ndimage.distance_transform_edt(np.pad(crop, 1))[1:-1, 1:-1]
+    h_px, w_px = crop.shape
+    if mode == "extrude":
+        half = np.where(crop, 0.5 * min(h_px, w_px), 0.0)
+    elif mode == "round":
+        big = float(inner.max())
+        size = int(2 * math.ceil(big) + 1)
+        local_r = ndimage.maximum_filter(inner, size=min(size, 2 * max(h_px, w_px) + 1))
+        local_r = np.maximum(local_r, inner)
+        half = np.sqrt(np.clip(inner * (2 * local_r - inner), 0.0, None))
+    else:
+        raise ValueError(f"unknown inflation {mode!r}; known: round, extrude")
+    depth_px = 2 * float(half.max())
+    longest = max(h_px, w_px, depth_px)
+    r = resolution
+    cells = r - 2
+    px_per_cell = longest / cells
+    # world frame of the view: image right, image up, towards the camera (cell units)
+    ticks = (np.arange(r) + 0.5) - r / 2  # cell centres, in cells, centred
+    a, b, c = np.meshgrid(ticks, ticks, ticks, indexing="ij")  # along right, up, towards
+    col = np.floor(a * px_per_cell + w_px / 2).astype(np.int64)
+    row = np.floor(h_px / 2 - b * px_per_cell).astype(np.int64)
+    valid = (col >= 0) & (col < w_px) & (row >= 0) & (row < h_px)
+    depth_here = np.zeros(a.shape)
+    depth_here[valid] = half[row[valid], col[valid]]
+    occ_view = valid & (np.abs(c * px_per_cell) <= depth_here) & (depth_here > 0)
+    # (right, up, towards) axes of the view -> world (x, y, z) cell indices
+    right, up, d = camera.basis()
+    basis = np.round(np.stack([right, up, d])).astype(np.int64)  # rows: view axes in world
+    if not (np.abs(basis).sum(axis=1) == 1).all():
+        raise ValueError("inflation needs a view along a world axis")
+    idx = np.argwhere(occ_view)
+    centred = idx - (r - 1) / 2
+    world = centred @ basis + (r - 1) / 2
+    out = np.zeros((r, r, r), dtype=bool)
+    wi = np.rint(world).astype(np.int64)
+    out[wi[:, 0], wi[:, 1], wi[:, 2]] = True
+    return out
+
+
+class VisualHullLifter:
+    """The ``visual_hull`` lifter (see the module docstring)."""
+
+    def __init__(self, config: VisualHullConfig) -> None:
+        self.config = config
+
+    def lift_text(self, text: str, seed: int) -> LiftResult:
+        raise ValueError("visual_hull lifts image prompts only; use text_library for text")
+
+    def lift_images(self, views: list[ImageView], seed: int) -> LiftResult:
+        cfg = self.config
+        if not views:
+            raise ValueError("an image prompt needs at least one view")
+        masks, cams = [], []
+        for n, view in enumerate(views):
+            mask = silhouette(view.rgba, cfg.alpha_threshold, cfg.background_tolerance)
+            if not mask.any():
+                raise ValueError(f"view {n + 1} ({view.label}) shows no object")
+            masks.append(mask)
+            cams.append(view.camera)
+        cams = shared_scale(cams)
+        shrunk = [_shrink(m, c) for m, c in zip(masks, cams, strict=True)]
+        known = [i for i, v in enumerate(views) if v.known]
+        carve_views = known if len(known) >= 2 and not _parallel([cams[i] for i in known]) else []
+        r = cfg.resolution
+        if carve_views:
+            ms = [shrunk[i][0] for i in carve_views]
+            cs = [shrunk[i][1] for i in carve_views]
+            half = max(_visible_half_extent(c) for c in cs)
+            origin = np.mean([np.asarray(c.center, dtype=np.float64) for c in cs], axis=0)
+            coarse = carve(ms, cs, r, origin, 2 * half)
+            center, longest = _box_of(coarse, origin, 2 * half)
+            side = longest * r / (r - 2)  # one free cell each side
+            occ = carve(ms, cs, r, center, side)
+            method = "carve"
+        else:
+            pick = known[0] if known else 0
+            mask, cam = shrunk[pick]
+            mode = cfg.inflation
+            if mode == "auto":
+                mode = "extrude" if rectilinearity(mask) >= cfg.rectilinear else "round"
+            occ = inflate(mask, cam if views[pick].known else Camera.view("front", 1), r, mode)
+            method = f"inflate-{mode}"
+            carve_views = [pick]
+        if not occ.any():
+            raise ValueError(
+                "the views' silhouettes do not intersect: nothing is left after carving"
+            )
+        structure = SparseStructure.from_occupancy(occ)
+        return LiftResult(
+            structure=structure,
+            surface=surface_mesh(structure),
+            meta={"method": method, "views_used": len(carve_views), "voxels": len(structure)},
+        )
