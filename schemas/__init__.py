@@ -24,14 +24,15 @@ from schemas.prompts import (
     Prompt,
     TextPrompt,
 )
-from schemas.requests import GenerateRequest
-from schemas.results import AssetInfo, PartManifest, VersionInfo, VersionManifest
+from schemas.requests import EditRequest, GenerateRequest, PartOps
+from schemas.results import AssetInfo, PartManifest, VersionDiff, VersionInfo, VersionManifest
 
 __all__ = [
     "AssetInfo",
     "BlobRef",
     "CameraSpec",
     "Conflict",
+    "EditRequest",
     "ErrorCode",
     "ErrorInfo",
     "GenerateRequest",
@@ -47,11 +48,13 @@ __all__ = [
     "MeshragError",
     "NotFound",
     "PartManifest",
+    "PartOps",
     "PointCloudPrompt",
     "Prompt",
     "Stage",
     "TextPrompt",
     "UnknownPlugin",
+    "VersionDiff",
     "VersionInfo",
     "VersionManifest",
     "json_schema",
@@ -65,12 +68,14 @@ def json_schema() -> dict[str, object]:
 
     models: list[type[BaseModel]] = [
         GenerateRequest,
+        EditRequest,
         JobStatus,
         JobResult,
         JobEvent,
         ErrorInfo,
         VersionInfo,
         VersionManifest,
+        VersionDiff,
         AssetInfo,
     ]
     _, defs = models_json_schema([(m, "validation") for m in models], title="meshrag wire contract")

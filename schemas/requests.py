@@ -1,13 +1,13 @@
-"""What a web backend sends: a request to generate (a new version of) an asset."""
+"""What a web backend sends: generate (a new version of) an asset, or edit one."""
 
 from __future__ import annotations
 
 import uuid
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.prompts import Prompt
+from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt
 
 #: The default pipeline: convex decomposition, then per part the hull when it is nearly
 #: convex and the shrink-wrapped hull otherwise (see ``worker/pipeline/generate``).
@@ -51,4 +51,82 @@ class GenerateRequest(BaseModel):
             raise ValueError("give asset_id (existing asset) or asset_name (new asset), not both")
         if self.prompt.kind == "point_cloud" and (self.lifter is not None or self.lifter_config):
             raise ValueError("a point-cloud prompt is not lifted: drop lifter/lifter_config")
+        return self
+
+
+class PartOps(BaseModel):
+    """Edit guidance as operations on parts (by part id, or by index within the base).
+
+    ``remove`` drops parts; ``regenerate`` makes named parts again from their own points
+    (with ``generator``/``seed`` when given, else the request's); ``add`` generates a new
+    region given as points, in the asset's frame. Nothing else is generated.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["parts"] = "parts"
+    remove: list[str] = Field(default_factory=list, max_length=1000)
+    regenerate: list[str] = Field(default_factory=list, max_length=1000)
+    generator: str | None = Field(default=None, min_length=1, max_length=64)
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    add: PointCloudPrompt | None = None
+
+    @model_validator(mode="after")
+    def _something(self) -> PartOps:
+        if not (self.remove or self.regenerate or self.add):
+            raise ValueError("part operations need at least one of remove, regenerate, add")
+        both = set(self.remove) & set(self.regenerate)
+        if both:
+            raise ValueError(f"part {sorted(both)[0]} is both removed and regenerated")
+        return self
+
+
+Guidance = Annotated[ImagePrompt | PointCloudPrompt | PartOps, Field(discriminator="kind")]
+
+
+class EditRequest(BaseModel):
+    """Edit an asset: the result is a new version whose parent is ``base_version``.
+
+    Image or point-cloud guidance runs the paper's flow: the base mesh is aligned to the
+    guidance cloud, the guidance points it explains (nearer than ``explained`` × the
+    guidance's box diagonal) are removed, specks under ``min_residual_points`` dropped, and
+    only the residual is segmented and generated. Kept parts keep their mesh blobs.
+
+    The base must still be the asset's head when the version is committed, else the edit
+    fails with a conflict; ``branch=True`` then commits it beside the head instead (the
+    head stays where it is).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    asset_id: uuid.UUID
+    base_version: int | Literal["head"] = Field(default="head", description="a number or head")
+    guidance: Guidance
+    branch: bool = False
+    explained: float = Field(
+        default=0.02,
+        gt=0.0,
+        le=0.5,
+        description="guidance points nearer the aligned base than this fraction of the "
+        "guidance's box diagonal are explained by it",
+    )
+    min_residual_points: int = Field(default=48, ge=1, le=100_000)
+    segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
+    segmenter_config: dict[str, Any] = Field(default_factory=dict)
+    generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
+    generator_config: dict[str, Any] = Field(default_factory=dict)
+    lifter: str | None = Field(default=None, min_length=1, max_length=64)
+    lifter_config: dict[str, Any] = Field(default_factory=dict)
+    batch_size: int = Field(default=8, ge=1, le=64)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
+    idempotency_key: str | None = Field(default=None, min_length=1, max_length=200)
+    message: str | None = Field(default=None, max_length=1000, description="version message")
+
+    @model_validator(mode="after")
+    def _base(self) -> EditRequest:
+        if isinstance(self.base_version, int) and self.base_version < 1:
+            raise ValueError(f"base_version must be >= 1 or 'head', got {self.base_version}")
+        if self.guidance.kind != "image" and (self.lifter is not None or self.lifter_config):
+            raise ValueError("only image guidance is lifted: drop lifter/lifter_config")
         return self

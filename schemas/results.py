@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import uuid
 from datetime import datetime
+from typing import Any
 
 from pydantic import BaseModel, Field
 
@@ -11,8 +12,13 @@ from schemas.blobs import BlobRef
 
 
 class PartManifest(BaseModel):
-    """One part of a version: its mesh in the generator's frame and where it sits."""
+    """One part of a version: its mesh in the generator's frame and where it sits.
 
+    ``part_id`` names the part across versions: a part an edit keeps keeps its id (and its
+    mesh blob), so ``diff`` can tell kept parts from added and removed ones.
+    """
+
+    part_id: str = Field(default="", max_length=64, description="stable across versions")
     index: int = Field(ge=0)
     mesh: BlobRef = Field(description="part mesh (PLY) in the generator's own frame")
     transform: list[list[float]] = Field(description="4x4 row-major T_final, part frame -> asset")
@@ -48,7 +54,23 @@ class VersionManifest(BaseModel):
         default=None, description="image/text prompts: the cloud sampled from the structure"
     )
     segmentation: BlobRef | None = None
+    #: edits: the version edited, what guided it, and the 4x4 alignment of the base onto
+    #: the guidance (kept parts' transforms are this composed with their old ones)
+    base_version: int | None = None
+    edit: dict[str, Any] | None = None
     parts: list[PartManifest]
+
+
+class VersionDiff(BaseModel):
+    """Parts of version ``b`` against version ``a`` of one asset, by part id."""
+
+    asset_id: uuid.UUID
+    a: int
+    b: int
+    added: list[str] = Field(description="part ids in b and not in a")
+    removed: list[str] = Field(description="part ids in a and not in b")
+    kept: list[str] = Field(description="part ids in both with the same mesh blob")
+    moved: list[str] = Field(default_factory=list, description="kept parts whose transform differs")
 
 
 class VersionInfo(BaseModel):

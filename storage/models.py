@@ -109,6 +109,8 @@ class Job(Base):
     segmentation_key: Mapped[str | None] = mapped_column(String(64))
     #: image/text prompts: {"lifter", "prompt", "images", "structure", "cloud", "meta"}
     lift: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: edits: the plan (base, alignment, kept parts, what guided it)
+    edit: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()

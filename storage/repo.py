@@ -122,14 +122,17 @@ def commit_version(
     stats: dict[str, Any],
     message: str | None,
     expected_head: uuid.UUID | str | None = "any",
+    branch_from: uuid.UUID | None = None,
 ) -> AssetVersion:
     """Insert the asset's next version and move its head to it by compare-and-swap.
 
     ``write_blobs(number, parent_number) -> (mesh, manifest)`` is called once the number is
     known (the manifest records it). ``expected_head="any"`` takes whatever head is current
     as the parent; a version id (or None for "no versions yet") must still be the head,
-    else :class:`Conflict`. The asset row is locked (``FOR UPDATE`` on PostgreSQL; SQLite
-    serializes writers) so numbers stay gapless and unique.
+    else :class:`Conflict` — unless ``branch_from`` names a version, which then becomes
+    the parent of a version committed beside the head (the head does not move). The asset
+    row is locked (``FOR UPDATE`` on PostgreSQL; SQLite serializes writers) so numbers stay
+    gapless and unique.
     """
     asset = session.scalars(
         select(Asset).where(Asset.id == asset_id).with_for_update()
@@ -137,12 +140,13 @@ def commit_version(
     if asset is None:
         raise NotFound(f"asset {asset_id} does not exist")
     head_id = asset.head_version_id
+    move_head = True
+    parent_id = head_id
     if expected_head != "any" and expected_head != head_id:
-        raise Conflict(
-            f"asset {asset_id} head moved: expected {expected_head}, found {head_id}; "
-            "rebase the edit on the new head or ask for a branch"
-        )
-    parent = session.get(AssetVersion, head_id) if head_id else None
+        if branch_from is None:
+            raise Conflict(head_moved_message(session, asset_id, expected_head, head_id))
+        move_head, parent_id = False, branch_from
+    parent = session.get(AssetVersion, parent_id) if parent_id else None
     number = (
         session.scalar(
             select(func.coalesce(func.max(AssetVersion.number), 0)).where(
@@ -168,6 +172,8 @@ def commit_version(
         session.flush()
     except IntegrityError as exc:  # a concurrent writer took the number
         raise Conflict(f"version {number} of asset {asset_id} was taken concurrently") from exc
+    if not move_head:
+        return version
     moved = session.execute(
         update(Asset)
         .where(
@@ -183,6 +189,21 @@ def commit_version(
     return version
 
 
+def head_moved_message(
+    session: Session, asset_id: uuid.UUID, expected: uuid.UUID | str | None, head: uuid.UUID | None
+) -> str:
+    def number(version_id: uuid.UUID | str | None) -> str:
+        if version_id is None or isinstance(version_id, str):
+            return "no version"
+        v = session.get(AssetVersion, version_id)
+        return f"version {v.number}" if v is not None else str(version_id)
+
+    return (
+        f"conflict: the edit's base {number(expected)} is no longer the head of asset "
+        f"{asset_id} (the head is {number(head)}); edit the new head or ask for a branch"
+    )
+
+
 # -- jobs ---------------------------------------------------------------------------------
 
 
@@ -195,6 +216,7 @@ def create_job(
     idempotency_key: str | None,
     priority: int,
     kind: str = "generate",
+    base_version_id: uuid.UUID | None = None,
 ) -> tuple[Job, bool]:
     """Insert a queued job; with an idempotency key already used, return that job instead.
 
@@ -219,6 +241,7 @@ def create_job(
         asset_id=asset_id,
         idempotency_key=idempotency_key,
         priority=priority,
+        base_version_id=base_version_id,
         progress=0.0,
         attempts=0,
         stage_seconds={},

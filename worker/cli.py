@@ -178,6 +178,81 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_generate(args)
 
 
+def _edit_request(args: argparse.Namespace, client: Any) -> Any:
+    from schemas.requests import EditRequest, PartOps
+
+    kinds = [
+        bool(args.image),
+        bool(args.points_file),
+        bool(args.remove_part or args.regenerate_part or args.add_points),
+    ]
+    if sum(kinds) != 1:
+        raise InvalidRequest(
+            "give one kind of guidance: --image PATH[:VIEW] …, --points FILE, or part "
+            "operations (--remove-part, --regenerate-part, --add-points)"
+        )
+    guidance: Any
+    if args.image:
+        views = [client.upload_image(path, view=view) for path, view in map(_image_arg, args.image)]
+        guidance = client.image_prompt(views)
+    elif args.points_file:
+        guidance = client.upload_prompt(args.points_file)
+    else:
+        guidance = PartOps(
+            remove=args.remove_part or [],
+            regenerate=args.regenerate_part or [],
+            generator=args.part_generator,
+            seed=args.part_seed,
+            add=client.upload_prompt(args.add_points) if args.add_points else None,
+        )
+    base: int | str = "head" if args.base in (None, "head") else int(args.base)
+    return EditRequest(
+        asset_id=uuid.UUID(args.asset),
+        base_version=base,  # type: ignore[arg-type]
+        guidance=guidance,
+        branch=args.branch,
+        explained=args.explained,
+        segmenter=args.segmenter,
+        generator=args.generator,
+        lifter=args.lifter,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        message=args.message,
+        idempotency_key=args.idempotency_key,
+    )
+
+
+def cmd_edit(args: argparse.Namespace) -> int:
+    # like generate, an edit runs in-process against the configured database and blobs
+    settings = dataclasses.replace(Settings.from_env(), broker_url=None, result_backend=None)
+    client = _client(settings)
+    job_id = client.submit(_edit_request(args, client))
+    st = _follow(client, job_id, show=not args.quiet)
+    if st.state is not JobState.succeeded or st.result is None:
+        msg = st.error.message if st.error else st.state.value
+        print(f"meshrag: edit {job_id} {st.state.value}: {msg}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
+        return 1
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        client.export(st.result.asset_id, out, version=st.result.version)
+    summary = _summary(st, out)
+    edit = client.manifest(st.result.asset_id, st.result.version).edit or {}
+    summary.update(kept=len(edit.get("kept", [])), new_parts=edit.get("new_parts", 0))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"asset {summary['asset']} version {summary['version']} (parent "
+            f"{summary['parent']}): {summary['kept']} parts kept, {summary['new_parts']} new, "
+            f"{summary['faces']} faces"
+        )
+        if out:
+            print(f"wrote {out.resolve()}")
+    return 0
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
     settings = Settings.from_env()
     if settings.embedded:
@@ -210,20 +285,79 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0 if st.state is not JobState.failed else 1
 
 
+def _version_summary(r: Any) -> dict[str, Any]:
+    """A new version as one JSON line, with the keys ``generate --json`` uses."""
+    return {
+        "asset": str(r.asset_id),
+        "version": r.number,
+        "parent": r.parent,
+        "job": str(r.job_id) if r.job_id else None,
+        "created_at": r.created_at.isoformat(timespec="seconds"),
+        "message": r.message,
+        "parts": r.parts,
+        "faces": r.faces,
+        "mesh": r.mesh.key,
+    }
+
+
 def cmd_history(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
     rows = client.history(args.asset)
     if args.json:
         print(json.dumps([r.model_dump(mode="json") for r in rows]))
         return 0
-    print(f"{'version':>7} {'parent':>6} {'parts':>5} {'faces':>6}  created                    job")
+    print(
+        f"{'version':>7} {'parent':>6}  {'job':<36}  {'created':<25} {'parts':>5} "
+        f"{'faces':>7}  message"
+    )
     for r in rows:
         parent = "-" if r.parent is None else str(r.parent)
+        job = str(r.job_id) if r.job_id else "-"
         print(
-            f"{r.number:>7} {parent:>6} {r.parts:>5} {r.faces:>6}  "
-            f"{r.created_at.isoformat(timespec='seconds'):<25}  {r.job_id}"
+            f"{r.number:>7} {parent:>6}  {job:<36}  "
+            f"{r.created_at.isoformat(timespec='seconds'):<25} {r.parts:>5} {r.faces:>7}"
             + (f"  {r.message}" if r.message else "")
         )
+    return 0
+
+
+def _print_version(r: Any, as_json: bool, verb: str) -> None:
+    if as_json:
+        print(json.dumps(_version_summary(r)))
+    else:
+        print(
+            f"{verb} asset {r.asset_id} version {r.number} (parent {r.parent or '-'}): "
+            f"{r.parts} parts, {r.faces} faces"
+        )
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    _print_version(client.import_mesh(args.mesh, name=args.name), args.json, "imported:")
+    return 0
+
+
+def cmd_revert(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    r = client.revert(args.asset, args.version, message=args.message)
+    _print_version(r, args.json, "reverted:")
+    return 0
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    d = client.diff(args.asset, args.a, args.b)
+    if args.json:
+        print(d.model_dump_json())
+        return 0
+    print(f"asset {d.asset_id}: version {d.b} against version {d.a}")
+    for label, ids in (
+        ("added", d.added),
+        ("removed", d.removed),
+        ("kept", d.kept),
+        ("moved", d.moved),
+    ):
+        print(f"{label:>8} {len(ids):>4}  {' '.join(ids)}".rstrip())
     return 0
 
 
@@ -362,6 +496,59 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_edit(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from tqdm import tqdm
+
+    from worker.client import Client
+    from worker.edit_eval import EditEvalReport, evaluate_edit_object
+    from worker.evaluate import find_meshes
+
+    folder = Path(args.folder)
+    paths = find_meshes(folder)[: args.limit or None]
+    if not paths:
+        print(f"meshrag: no meshes in {folder}", file=sys.stderr)
+        return 2
+    if args.size < 16:
+        print(f"meshrag: --size must be at least 16, got {args.size}", file=sys.stderr)
+        return 2
+    report = EditEvalReport(
+        objects=[],
+        settings={
+            "folder": str(folder),
+            "seed": args.seed,
+            "size": args.size,
+            "samples": args.samples,
+        },
+    )
+    with tempfile.TemporaryDirectory(prefix="meshrag-eval-edit-") as tmp:
+        # an embedded client of its own: no services, and the user's assets stay untouched
+        home = Path(args.home) if args.home else Path(tmp) / "home"
+        client = Client(Settings.from_env({"MESHRAG_HOME": str(home)}))
+        for path in tqdm(paths, desc="eval-edit", unit="mesh", file=sys.stderr, disable=args.quiet):
+            try:
+                report.objects.append(
+                    evaluate_edit_object(
+                        client,
+                        path,
+                        Path(tmp),
+                        seed=args.seed,
+                        size=args.size,
+                        samples=args.samples,
+                    )
+                )
+            except (ValueError, MeshragError) as exc:
+                print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
+    if args.json:
+        Path(args.json).write_text(report.to_json())
+    markdown = report.to_markdown()
+    if args.markdown:
+        Path(args.markdown).write_text(markdown)
+    print(markdown)
+    return 0
+
+
 def _render_outputs(out: str | None, stem: str, keys: list[str]) -> list[Path]:
     """One PNG path per view: ``--out`` is the file for a single view, else a folder (an
     existing one, or a path ending in ``/``) or a prefix; default ``./STEM-VIEW.png``."""
@@ -486,6 +673,50 @@ def parser() -> argparse.ArgumentParser:
     _job_options(p)
     p.set_defaults(func=cmd_submit)
 
+    p = sub.add_parser("edit", help="edit an asset in-process: a new version of only what changed")
+    p.add_argument("asset", help="the asset id")
+    p.add_argument("--base", help="the version to edit (a number; default: the head)")
+    p.add_argument(
+        "--image",
+        action="append",
+        metavar="PATH[:VIEW]",
+        help="a view of the edited object (repeatable)",
+    )
+    p.add_argument(
+        "--points", dest="points_file", help="a point cloud (or mesh) of the edited object"
+    )
+    p.add_argument(
+        "--remove-part", action="append", metavar="ID", help="a part id or index (repeatable)"
+    )
+    p.add_argument(
+        "--regenerate-part", action="append", metavar="ID", help="make this part again (repeatable)"
+    )
+    p.add_argument("--part-generator", help="generator for regenerated and added parts")
+    p.add_argument("--part-seed", type=int, help="seed for regenerated and added parts")
+    p.add_argument("--add-points", help="a region to add, as a point cloud in the asset's frame")
+    p.add_argument(
+        "--branch", action="store_true", help="if the base is no longer the head, branch beside it"
+    )
+    p.add_argument(
+        "--explained",
+        type=float,
+        default=0.02,
+        help="guidance points nearer the base than this share of its box diagonal count as kept",
+    )
+    p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
+    p.add_argument("--generator", default=DEFAULT_GENERATOR)
+    p.add_argument("--lifter")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--idempotency-key")
+    p.add_argument("--message", help="version message")
+    p.add_argument("--out", help="write the new version here (.glb, .obj or .ply)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--json", action="store_true", help="one JSON line naming the new version and its parent"
+    )
+    p.set_defaults(func=cmd_edit)
+
     p = sub.add_parser("status", help="a job's state, stage and progress")
     p.add_argument("job")
     p.add_argument("--wait", action="store_true")
@@ -497,6 +728,26 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("asset")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_history)
+
+    p = sub.add_parser("import", help="make a mesh file version 1 of a new asset")
+    p.add_argument("mesh", help="GLB/glTF (one part per mesh node), OBJ, PLY, STL or OFF")
+    p.add_argument("--name", help="name of the new asset (default: the file's stem)")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("diff", help="parts of version B against version A, by part id")
+    p.add_argument("asset")
+    p.add_argument("a", type=int)
+    p.add_argument("b", type=int)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_diff)
+
+    p = sub.add_parser("revert", help="a new head version equal to version N")
+    p.add_argument("asset")
+    p.add_argument("version", type=int)
+    p.add_argument("--message", help='version message (default: "revert to N")')
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.set_defaults(func=cmd_revert)
 
     p = sub.add_parser("export", help="write a version as GLB, OBJ or PLY")
     p.add_argument("asset")
@@ -540,6 +791,20 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "eval-edit", help="score editing a partial version against generating from scratch"
+    )
+    p.add_argument("folder", help="a folder of meshes (obj, ply, stl, off, glb)")
+    p.add_argument("--json", help="write every number, per object, here")
+    p.add_argument("--markdown", help="write the table here (it is printed too)")
+    p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=256, help="view width and height in pixels")
+    p.add_argument("--samples", type=int, default=30_000, help="surface samples per metric")
+    p.add_argument("--home", help="keep the assets in this MESHRAG_HOME (default: a temporary one)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval_edit)
 
     p = sub.add_parser("render", help="render a mesh file to PNGs (one per view)")
     p.add_argument("mesh", help="a mesh file (obj, ply, stl, off, glb); it is normalized first")

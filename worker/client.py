@@ -28,8 +28,8 @@ from schemas.prompts import (
     PointCloudPrompt,
     TextPrompt,
 )
-from schemas.requests import GenerateRequest
-from schemas.results import AssetInfo, VersionInfo, VersionManifest
+from schemas.requests import EditRequest, GenerateRequest, PartOps
+from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.models import Asset, AssetVersion
 from worker.config import Settings
@@ -42,7 +42,7 @@ def _utc(t: datetime) -> datetime:
     return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
-def _request_hash(request: GenerateRequest) -> str:
+def _request_hash(request: GenerateRequest | EditRequest) -> str:
     payload = request.model_dump(mode="json", exclude={"idempotency_key"})
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
@@ -145,6 +145,41 @@ class Client:
         except ValueError as exc:
             raise InvalidPrompt(str(exc)) from exc
 
+    def _validate_edit(self, request: EditRequest) -> uuid.UUID:
+        """An edit's plugins, guidance and base; returns the base version's id."""
+        from worker.edits import check_edit
+        from worker.pipeline.generate import GENERATORS
+        from worker.pipeline.segment import SEGMENTERS
+
+        SEGMENTERS.get(request.segmenter).parse_config(request.segmenter_config)
+        GENERATORS.get(request.generator).parse_config(request.generator_config)
+        guidance = request.guidance
+        if isinstance(guidance, PartOps):
+            if guidance.generator:
+                GENERATORS.get(guidance.generator)
+            if guidance.add is not None:
+                self._validate_cloud_prompt(guidance.add, request.seed)
+        elif isinstance(guidance, PointCloudPrompt):
+            self._validate_cloud_prompt(guidance, request.seed)
+        else:
+            self._validate_lift(
+                GenerateRequest(
+                    prompt=guidance, lifter=request.lifter, lifter_config=request.lifter_config
+                )
+            )
+        return check_edit(self.rt, request)
+
+    def _validate_cloud_prompt(self, prompt: PointCloudPrompt, seed: int) -> None:
+        if (prompt.blob.key, prompt.format) in self._validated:
+            return
+        try:
+            data = self.rt.blobs.get(prompt.blob)
+        except NotFound as exc:
+            raise InvalidPrompt(
+                f"prompt blob {prompt.blob.key} is not stored; upload it with upload_prompt first"
+            ) from exc
+        self._validate_prompt_bytes(data, prompt, seed)
+
     def _validate_lift(self, request: GenerateRequest) -> None:
         """Image/text prompts: the lifter exists, takes this kind, its config parses; the
         images are stored and decode; a text the template library cannot match is refused."""
@@ -205,8 +240,11 @@ class Client:
 
     # -- jobs ------------------------------------------------------------------------------
 
-    def validate(self, request: GenerateRequest) -> None:
+    def validate(self, request: GenerateRequest | EditRequest) -> None:
         """Everything that can be checked before a job exists; raises with the problem."""
+        if isinstance(request, EditRequest):
+            self._validate_edit(request)
+            return
         from worker.pipeline.generate import GENERATORS
         from worker.pipeline.segment import SEGMENTERS
 
@@ -219,23 +257,18 @@ class Client:
         prompt = request.prompt
         if not isinstance(prompt, PointCloudPrompt):
             self._validate_lift(request)
-        elif (prompt.blob.key, prompt.format) not in self._validated:
-            try:
-                data = self.rt.blobs.get(prompt.blob)
-            except NotFound as exc:
-                raise InvalidPrompt(
-                    f"prompt blob {prompt.blob.key} is not stored; "
-                    "upload it with upload_prompt first"
-                ) from exc
-            self._validate_prompt_bytes(data, prompt, request.seed)
+        else:
+            self._validate_cloud_prompt(prompt, request.seed)
         if request.asset_id is not None:
             with self.rt.db.session() as s:
                 repo.get_asset(s, request.asset_id)
 
-    def submit(self, request: GenerateRequest, *, validate: bool = True) -> uuid.UUID:
+    def submit(self, request: GenerateRequest | EditRequest, *, validate: bool = True) -> uuid.UUID:
         """Create the job (and its asset) in one transaction, then dispatch it.
 
-        The same idempotency key returns the same job without dispatching it again.
+        An :class:`EditRequest` is checked (the asset, its base version, the guidance, the
+        parts it names) and its base resolved to a version now: "head" means the head at
+        submit. The same idempotency key returns the same job without dispatching it again.
         """
         if validate:
             self.validate(request)
@@ -263,7 +296,23 @@ class Client:
                 raise
         return job_id
 
-    def _insert_job(self, request: GenerateRequest) -> tuple[uuid.UUID, bool]:
+    def _insert_job(self, request: GenerateRequest | EditRequest) -> tuple[uuid.UUID, bool]:
+        if isinstance(request, EditRequest):
+            from worker.edits import check_edit
+
+            base_id = check_edit(self.rt, request)
+            with self.rt.db.session() as s:
+                job, created = repo.create_job(
+                    s,
+                    request=request.model_dump(mode="json"),
+                    request_hash=_request_hash(request),
+                    asset_id=request.asset_id,
+                    idempotency_key=request.idempotency_key,
+                    priority=request.priority,
+                    kind="edit",
+                    base_version_id=base_id,
+                )
+                return job.id, created
         with self.rt.db.session() as s:
             asset_id = request.asset_id
             existing = None
@@ -353,26 +402,43 @@ class Client:
             )
 
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
-        aid = uuid.UUID(str(asset_id))
-        with self.rt.db.session() as s:
-            rows = repo.versions(s, aid)
-            numbers = {v.id: v.number for v in rows}
-            return [
-                VersionInfo(
-                    asset_id=v.asset_id,
-                    version_id=v.id,
-                    number=v.number,
-                    parent=numbers.get(v.parent_id) if v.parent_id else None,
-                    job_id=v.job_id,
-                    created_at=_utc(v.created_at),
-                    message=v.message,
-                    parts=int(v.stats.get("parts", 0)),
-                    faces=int(v.stats.get("faces", 0)),
-                    mesh=repo.blob_ref(s, v.mesh_key),
-                    manifest=repo.blob_ref(s, v.manifest_key),
-                )
-                for v in rows
-            ]
+        """Every version by number: parent, job, time, message, parts, faces, blobs."""
+        from worker import history
+
+        return history.history(self.rt, uuid.UUID(str(asset_id)))
+
+    def import_mesh(
+        self, source: str | Path | bytes, *, filename: str | None = None, name: str | None = None
+    ) -> VersionInfo:
+        """Make a mesh file (GLB/glTF, OBJ, PLY, STL, OFF) version 1 of a new asset.
+
+        Parts: a GLB's mesh nodes, else the mesh's connected components
+        (``worker.pipeline.importer``). ``name`` defaults to the file's stem.
+        """
+        from worker import history
+
+        if isinstance(source, bytes):
+            if filename is None:
+                raise InvalidPrompt("a mesh given as bytes needs a filename (for its format)")
+            data, fname = source, filename
+        else:
+            data = self._read_upload(Path(source), "a mesh file")
+            fname = filename or Path(source).name
+        return history.import_mesh(self.rt, data, fname, name)
+
+    def diff(self, asset_id: uuid.UUID | str, a: int, b: int) -> VersionDiff:
+        """Parts of version ``b`` against version ``a``: added, removed, kept, moved."""
+        from worker import history
+
+        return history.diff(self.rt, uuid.UUID(str(asset_id)), a, b)
+
+    def revert(
+        self, asset_id: uuid.UUID | str, version: int, message: str | None = None
+    ) -> VersionInfo:
+        """A new head version equal to ``version`` (same GLB and parts), parent the old head."""
+        from worker import history
+
+        return history.revert(self.rt, uuid.UUID(str(asset_id)), version, message)
 
     def manifest(self, asset_id: uuid.UUID | str, version: int | None = None) -> VersionManifest:
         with self.rt.db.session() as s:

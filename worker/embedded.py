@@ -22,10 +22,11 @@ def run_job(rt: Runtime, job_id: uuid.UUID, on_progress: ProgressFn | None = Non
     """plan → generate every batch → finalize, marking the job failed on any error."""
     try:
         batches = service.plan(rt, job_id, on_progress, started=time.perf_counter())
+        if batches is None:  # finished already
+            return
         for batch in batches:
             service.generate_batch(rt, job_id, batch, on_progress, started=time.perf_counter())
-        if batches:
-            service.finalize(rt, job_id, on_progress, started=time.perf_counter())
+        service.finalize(rt, job_id, on_progress, started=time.perf_counter())
     except BaseException as exc:
         service.fail(rt, job_id, exc)
         if not isinstance(exc, Exception):

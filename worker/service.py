@@ -23,7 +23,7 @@ from schemas.blobs import BlobRef
 from schemas.errors import ErrorCode, ErrorInfo, GenerationFailed, InvalidPrompt, MeshragError
 from schemas.jobs import JobResult, JobState, Stage
 from schemas.prompts import ImagePrompt, PointCloudPrompt, TextPrompt
-from schemas.requests import GenerateRequest
+from schemas.requests import EditRequest, GenerateRequest, PartOps
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobStore, blob_store_from_url, put_many
@@ -70,8 +70,21 @@ def _progress(
     return alive
 
 
-def _request(job_request: dict[str, Any]) -> GenerateRequest:
+def _request(kind: str, job_request: dict[str, Any]) -> GenerateRequest | EditRequest:
+    if kind == "edit":
+        return EditRequest.model_validate(job_request)
     return GenerateRequest.model_validate(job_request)
+
+
+def _generation(
+    request: GenerateRequest | EditRequest, edit: dict[str, Any] | None
+) -> tuple[str, dict[str, Any], int]:
+    """(generator, its config, seed) for the job's parts; an edit's part operations may
+    name their own generator and seed."""
+    if edit is not None and edit.get("generator") not in (None, request.generator):
+        return str(edit["generator"]), {}, int(edit.get("seed", request.seed))
+    seed = int(edit.get("seed", request.seed)) if edit is not None else request.seed
+    return request.generator, request.generator_config, seed
 
 
 def put_blob(rt: Runtime, data: bytes, media_type: str) -> BlobRef:
@@ -79,6 +92,11 @@ def put_blob(rt: Runtime, data: bytes, media_type: str) -> BlobRef:
     with rt.db.session() as s:
         repo.record_blob(s, ref)
     return ref
+
+
+def part_id(job_id: uuid.UUID, index: int) -> str:
+    """The stable id of the part a job made at ``index`` (the same on a re-run)."""
+    return uuid.uuid5(job_id, f"part-{index}").hex
 
 
 # -- plan ---------------------------------------------------------------------------------
@@ -93,85 +111,79 @@ def plan(
     job_id: uuid.UUID,
     on_progress: ProgressFn | None = None,
     started: float | None = None,
-) -> list[int]:
-    """Load and validate the prompt, segment it, store the parts. Returns the batch numbers.
+) -> list[int] | None:
+    """Load and validate the prompt (lift it; for an edit, decide what is kept), segment
+    what must be generated, store the parts. Returns the batch numbers: ``[]`` when nothing
+    is to be generated (an edit that only removes parts) and finalize comes next, None when
+    the job is finished already (a redelivered message) and nothing comes next.
 
     Re-running plan for the same job rewrites the same part rows (blobs are
-    content-addressed), so a redelivered message is harmless. A finished job returns [].
+    content-addressed), so a redelivered message is harmless.
     ``started`` (a perf_counter reading at task start) lets the task's wall time be recorded.
     """
-    from worker.pipeline.io import CloudLimits, read_prompt
-    from worker.pipeline.segment import SEGMENTERS
-    from worker.pipeline.stages import cloud_to_npz, make_batches, prepare_cloud, split_parts
+    from worker.pipeline.stages import cloud_to_npz, make_batches
 
     with rt.db.session() as s:
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
-            return []
-        request = _request(job.request)
+            return None
+        request = _request(job.kind, job.request)
+        base_id = job.base_version_id
         if not repo.start_stage(s, job_id, Stage.load, 0.0, new_attempt=True):
-            return []
+            return None
     if on_progress is not None:
         on_progress(Stage.load, 0.0)
-    t0 = time.perf_counter()
-    prompt = request.prompt
-    stage_seconds: dict[str, float] = {}
-    lift_record: dict[str, Any] | None = None
-    lift_refs: list[BlobRef] = []
-    if isinstance(prompt, PointCloudPrompt):
-        data = rt.blobs.get(prompt.blob)
-        limits = CloudLimits(
-            max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
-        )
-        cloud = read_prompt(
-            data,
-            prompt.format,
-            sample_points=prompt.sample_points,
-            seed=request.seed,
-            limits=limits,
-        )
-        cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
-        stage_seconds[Stage.load] = time.perf_counter() - t0
+    edit_record: dict[str, Any] | None = None
+    presegmented: IntArray | None = None
+    if isinstance(request, EditRequest):
+        from worker.edits import plan_edit
+
+        if base_id is None:
+            raise MeshragError(f"edit job {job_id} has no base version")
+        edit = plan_edit(rt, job_id, request, base_id)
+        cloud, edit_record = edit.cloud, edit.record
+        presegmented = edit.presegmented
+        stage_seconds, lift_record, lift_refs = edit.stage_seconds, edit.lift_record, edit.blobs
     else:
-        images = [rt.blobs.get(v.blob) for v in prompt.views] if prompt.kind == "image" else None
-        stage_seconds[Stage.load] = time.perf_counter() - t0
-        _progress(rt, job_id, Stage.lift, 0.0, on_progress)
+        cloud, stage_seconds, lift_record, lift_refs = _load_prompt(
+            rt, job_id, request, on_progress
+        )
+
+    rows: list[dict[str, Any]] = []
+    seg_ref: BlobRef | None = None
+    batches: list[list[int]] = []
+    if cloud is not None:
+        _progress(rt, job_id, Stage.segment, 0.0, on_progress)
         t0 = time.perf_counter()
-        cloud, lift_record, lift_refs = _lift(rt, request, images)
-        stage_seconds[Stage.lift] = time.perf_counter() - t0
-
-    _progress(rt, job_id, Stage.segment, 0.0, on_progress)
-    t0 = time.perf_counter()
-    segmenter = SEGMENTERS.get(request.segmenter).build(request.segmenter_config)
-    labels = np.asarray(segmenter.segment(cloud, request.seed), dtype=np.int64)
-    parts = split_parts(cloud, labels)
-    t_segment = time.perf_counter() - t0
-
-    # One blob holds the prompt cloud and its labels; each part row names its segment in it.
-    seg_ref = rt.blobs.put(cloud_to_npz(cloud, labels), "application/x-npz")
-    batches = make_batches(len(parts), request.batch_size)
-    rows = [
-        {
-            "index": i,
-            "batch": b,
-            "segment": parts[i].segment,
-            "point_count": len(parts[i].cloud),
-            "points_key": seg_ref.key,
-        }
-        for b, members in enumerate(batches)
-        for i in members
-    ]
+        labels = _segment(request, cloud, presegmented)
+        stage_seconds[Stage.segment] = time.perf_counter() - t0
+        # One blob holds the cloud and its labels; each part row names its segment in it.
+        seg_ref = rt.blobs.put(cloud_to_npz(cloud, labels), "application/x-npz")
+        segments, counts = np.unique(labels, return_counts=True)
+        batches = make_batches(len(segments), request.batch_size)
+        rows = [
+            {
+                "index": i,
+                "batch": b,
+                "segment": int(segments[i]),
+                "point_count": int(counts[i]),
+                "points_key": seg_ref.key,
+            }
+            for b, members in enumerate(batches)
+            for i in members
+        ]
     with rt.db.session() as s:
-        repo.record_blobs(s, [seg_ref, *lift_refs])
+        repo.record_blobs(s, [*([seg_ref] if seg_ref else []), *lift_refs])
         repo.add_parts(s, job_id, rows)
         repo.add_seconds(
             s,
             job_id,
-            stages={**stage_seconds, Stage.segment: t_segment},
+            stages=stage_seconds,
             tasks={"plan": _since(started)},
-            segmentation_key=seg_ref.key,
+            segmentation_key=seg_ref.key if seg_ref else None,
             lift=lift_record,
-            stage=Stage.generate.value,
+            edit=edit_record,
+            stage=Stage.generate.value if rows else Stage.retrieve.value,
             progress=0.0,
         )
     if on_progress is not None:
@@ -179,8 +191,66 @@ def plan(
     return list(range(len(batches)))
 
 
+def _load_prompt(
+    rt: Runtime, job_id: uuid.UUID, request: GenerateRequest, on_progress: ProgressFn | None
+) -> tuple[PointCloud, dict[str, float], dict[str, Any] | None, list[BlobRef]]:
+    """A generate job's prompt cloud: read, or lifted from images or text.
+    Returns (cloud, stage seconds, lift record, blobs written)."""
+    from worker.pipeline.io import CloudLimits, read_prompt
+    from worker.pipeline.stages import prepare_cloud
+
+    t0 = time.perf_counter()
+    prompt = request.prompt
+    if isinstance(prompt, PointCloudPrompt):
+        limits = CloudLimits(
+            max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
+        )
+        cloud = read_prompt(
+            rt.blobs.get(prompt.blob),
+            prompt.format,
+            sample_points=prompt.sample_points,
+            seed=request.seed,
+            limits=limits,
+        )
+        cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+        return cloud, {Stage.load: time.perf_counter() - t0}, None, []
+    images = [rt.blobs.get(v.blob) for v in prompt.views] if prompt.kind == "image" else None
+    seconds: dict[str, float] = {Stage.load: time.perf_counter() - t0}
+    _progress(rt, job_id, Stage.lift, 0.0, on_progress)
+    t0 = time.perf_counter()
+    cloud, lift_record, lift_refs = _lift(
+        rt, prompt, request.lifter, request.lifter_config, request.seed, images
+    )
+    seconds[Stage.lift] = time.perf_counter() - t0
+    return cloud, seconds, lift_record, lift_refs
+
+
+def _segment(
+    request: GenerateRequest | EditRequest, cloud: PointCloud, presegmented: IntArray | None
+) -> IntArray:
+    """Labels for the cloud: the segmenter's, or the given ones where they are ≥ 0 and the
+    segmenter's (shifted past them) on the points labelled −1 (an edit's added region)."""
+    from worker.pipeline.segment import SEGMENTERS
+
+    segmenter = SEGMENTERS.get(request.segmenter).build(request.segmenter_config)
+    if presegmented is None:
+        return np.asarray(segmenter.segment(cloud, request.seed), dtype=np.int64)
+    labels = np.asarray(presegmented, dtype=np.int64).copy()
+    todo = labels < 0
+    if todo.any():
+        offset = int(labels.max()) + 1 if (~todo).any() else 0
+        sub = np.asarray(segmenter.segment(cloud.subset(todo), request.seed), dtype=np.int64)
+        labels[todo] = sub + offset
+    return labels
+
+
 def _lift(
-    rt: Runtime, request: GenerateRequest, images: list[bytes] | None
+    rt: Runtime,
+    prompt: ImagePrompt | TextPrompt,
+    lifter_name: str | None,
+    lifter_config: dict[str, Any],
+    seed: int,
+    images: list[bytes] | None,
 ) -> tuple[PointCloud, dict[str, Any], list[BlobRef]]:
     """Lift an image or text prompt; store the prompt, the structure and the sampled cloud.
 
@@ -193,16 +263,14 @@ def _lift(
     from worker.pipeline.samples import sample_surface, write_ply
     from worker.pipeline.stages import prepare_cloud
 
-    prompt = request.prompt
-    assert isinstance(prompt, ImagePrompt | TextPrompt)
-    lifter = lifter_for(prompt.kind, request.lifter).name
+    lifter = lifter_for(prompt.kind, lifter_name).name
     limits = ImageLimits(max_bytes=rt.settings.max_prompt_bytes)
     try:
-        lifted = lift(prompt, lifter, request.lifter_config, request.seed, images, limits)
+        lifted = lift(prompt, lifter, lifter_config, seed, images, limits)
     except ValueError as exc:
         raise InvalidPrompt(str(exc), stage=Stage.lift) from exc
-    cloud = sample_surface(lifted.surface, prompt.sample_points, request.seed)
-    cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+    cloud = sample_surface(lifted.world_surface(), prompt.sample_points, seed)
+    cloud = prepare_cloud(cloud, prompt.sample_points, seed)
     prompt_json = json.dumps(prompt.model_dump(mode="json"), sort_keys=True).encode()
     prompt_ref, structure_ref, cloud_ref = put_many(
         rt.blobs,
@@ -220,6 +288,7 @@ def _lift(
         "cloud": cloud_ref.model_dump(mode="json"),
         "resolution": lifted.structure.resolution,
         "voxels": len(lifted.structure),
+        "to_world": lifted.to_world,
         "meta": dict(lifted.meta),
     }
     return cloud, record, [prompt_ref, structure_ref, cloud_ref]
@@ -264,7 +333,8 @@ def generate_batch(
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return {"batch": batch, "status": "skipped", "parts": []}
-        request = _request(job.request)
+        request = _request(job.kind, job.request)
+        gen_name, gen_config, gen_seed = _generation(request, job.edit)
         todo = [
             (p.index, p.segment, p.points_key)
             for p in repo.parts_of(s, job_id, batch)
@@ -273,20 +343,19 @@ def generate_batch(
     if not todo:
         return {"batch": batch, "status": "done", "parts": []}
     clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
-    generator = GENERATORS.get(request.generator).build(request.generator_config)
+    generator = GENERATORS.get(gen_name).build(gen_config)
     batch_error = ""
     t0 = time.perf_counter()
     try:
-        outcomes = generator.generate(clouds, request.seed)
+        outcomes = generator.generate(clouds, gen_seed)
     except Exception as exc:  # a generator that breaks its contract fails the batch's parts
-        log.exception("generator %s raised on job %s batch %s", request.generator, job_id, batch)
+        log.exception("generator %s raised on job %s batch %s", gen_name, job_id, batch)
         outcomes = None
-        batch_error = f"generator {request.generator!r} raised {type(exc).__name__}: {exc}"
+        batch_error = f"generator {gen_name!r} raised {type(exc).__name__}: {exc}"
     seconds = time.perf_counter() - t0
     if outcomes is not None and len(outcomes) != len(clouds):
         batch_error = (
-            f"generator {request.generator!r} returned {len(outcomes)} meshes "
-            f"for {len(clouds)} parts"
+            f"generator {gen_name!r} returned {len(outcomes)} meshes for {len(clouds)} parts"
         )
         outcomes = None
 
@@ -366,7 +435,10 @@ def finalize(
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return JobResult.model_validate(job.result) if job.result else None
-        request = _request(job.request)
+        request = _request(job.kind, job.request)
+        edit = job.edit
+        base_id = job.base_version_id
+        gen_name, _, gen_seed = _generation(request, edit)
         asset_id = job.asset_id
         parts = [
             (
@@ -388,13 +460,14 @@ def finalize(
         repo.start_stage(s, job_id, Stage.retrieve, 0.0)
     if asset_id is None:
         raise MeshragError(f"job {job_id} has no asset")
-    if not parts:
+    kept = [PartManifest.model_validate(k) for k in (edit or {}).get("kept", [])]
+    if not parts and not kept:
         raise GenerationFailed("segmentation produced no parts", stage=Stage.generate)
     ok = [p for p in parts if p[5] == "done" and p[4]]
     failed = [p for p in parts if p not in ok]
     total_points = sum(p[2] for p in parts)
     failed_points = sum(p[2] for p in failed)
-    if not ok or failed_points > MAX_FAILED_POINT_SHARE * total_points:
+    if parts and (not ok or failed_points > MAX_FAILED_POINT_SHARE * total_points):
         detail = "; ".join(f"part {p[0]}: {p[6] or p[5]}" for p in failed[:5])
         raise GenerationFailed(
             f"{len(failed)} of {len(parts)} parts failed to generate "
@@ -413,18 +486,19 @@ def finalize(
         mesh = mesh_from_bytes(rt.blobs.get(mesh_key))
         cloud = clouds[n]
         t0 = time.perf_counter()
-        pose, world = place_part(mesh, cloud, seed=request.seed + index)
+        pose, world = place_part(mesh, cloud, seed=gen_seed + index)
         retrieve_seconds.append(time.perf_counter() - t0)
         placed.append(world)
         manifests.append(
             PartManifest(
+                part_id=part_id(job_id, index),
                 index=index,
                 mesh=refs[mesh_key],
                 transform=pose.final.tolist(),
                 segment=segment,
                 points=count,
-                generator=request.generator,
-                seed=request.seed,
+                generator=gen_name,
+                seed=gen_seed,
                 faces=int(faces or mesh.n_faces),
                 icp_fitness=pose.fitness,
                 icp_rmse=pose.rmse,
@@ -432,6 +506,17 @@ def finalize(
         )
         if on_progress is not None and n % 4 == 3:
             on_progress(Stage.retrieve, (n + 1) / len(ok))
+
+    if kept:  # an edit: the kept parts first, by reference, placed by their new transforms
+        from worker.pipeline.assemble import place
+
+        kept_placed = [
+            place(mesh_from_bytes(rt.blobs.get(k.mesh)), np.asarray(k.transform, np.float64))
+            for k in kept
+        ]
+        start = max(k.index for k in kept) + 1
+        manifests = kept + [m.model_copy(update={"index": start + m.index}) for m in manifests]
+        placed = kept_placed + placed
 
     # assemble and store take milliseconds: reported to the callback, not written as stages
     if on_progress is not None:
@@ -459,6 +544,8 @@ def finalize(
             seed=request.seed,
             segmentation=seg_ref,
             **_manifest_prompt(request, lift_record),
+            base_version=edit["base_version"] if edit else None,
+            edit=_edit_summary(edit, len(manifests) - len(kept)) if edit else None,
             parts=manifests,
         )
         data = json.dumps(manifest.model_dump(mode="json"), sort_keys=True).encode()
@@ -476,8 +563,12 @@ def finalize(
             "faces": faces_total,
             "vertices": vertices_total,
             "failed_parts": [p[0] for p in failed],
-            "retrieve_ms_median": 1000 * float(np.median(retrieve_seconds)),
+            "retrieve_ms_median": 1000 * float(np.median(retrieve_seconds))
+            if retrieve_seconds
+            else 0.0,
         }
+        if edit is not None:
+            stats.update(kept_parts=len(kept), new_parts=len(manifests) - len(kept))
         version = repo.commit_version(
             s,
             asset_id=asset_id,
@@ -485,6 +576,9 @@ def finalize(
             write_blobs=write_blobs,
             stats=stats,
             message=request.message,
+            # an edit commits only onto its base (compare-and-swap), or beside it (branch)
+            expected_head=base_id if isinstance(request, EditRequest) else "any",
+            branch_from=base_id if isinstance(request, EditRequest) and request.branch else None,
         )
         parent = s.get(type(version), version.parent_id) if version.parent_id else None
         t_store = time.perf_counter() - t0
@@ -512,9 +606,34 @@ def finalize(
     return result
 
 
-def _manifest_prompt(request: GenerateRequest, lift: dict[str, Any] | None) -> dict[str, Any]:
+def _edit_summary(edit: dict[str, Any], new_parts: int) -> dict[str, Any]:
+    """What a version's manifest says about the edit that made it."""
+    keys = (
+        "guidance",
+        "alignment",
+        "alignment_start",
+        "alignment_residual",
+        "explained",
+        "guidance_points",
+        "explained_points",
+        "residual_points",
+        "removed",
+        "regenerated",
+        "added_points",
+    )
+    return {k: edit[k] for k in keys if k in edit} | {
+        "kept": [k["part_id"] for k in edit.get("kept", [])],
+        "new_parts": new_parts,
+    }
+
+
+def _manifest_prompt(
+    request: GenerateRequest | EditRequest, lift: dict[str, Any] | None
+) -> dict[str, Any]:
     """The manifest's prompt fields: the cloud's blob, or what the prompt was lifted to."""
-    prompt = request.prompt
+    prompt = request.prompt if isinstance(request, GenerateRequest) else request.guidance
+    if isinstance(prompt, PartOps):
+        return {"prompt": None, "prompt_kind": "parts"}
     if isinstance(prompt, PointCloudPrompt) or lift is None:
         return {"prompt": getattr(prompt, "blob", None), "prompt_kind": prompt.kind}
     return {

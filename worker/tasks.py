@@ -64,12 +64,15 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
     ok, batches = _or_fail(job_id, "plan", lambda rt, jid: service.plan(rt, jid, started=started))
     if not ok:
         return {"job": job_id, "status": "failed"}
-    if not batches:
+    if batches is None:
         return {"job": job_id, "status": "skipped"}
     priority = self.request.delivery_info.get("priority") if self.request.delivery_info else None
     options = {"priority": priority} if priority is not None else {}
-    header = [generate_parts.si(job_id, b).set(**options) for b in batches]
     body = finalize.si(job_id).set(**options).on_error(on_chord_error.s(job_id))
+    if not batches:  # an edit that generates nothing (it only removes parts): finalize alone
+        body.apply_async()
+        return {"job": job_id, "status": "planned", "batches": 0}
+    header = [generate_parts.si(job_id, b).set(**options) for b in batches]
     chord(header)(body)
     return {"job": job_id, "status": "planned", "batches": len(batches)}
 

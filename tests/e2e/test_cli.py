@@ -157,3 +157,39 @@ def test_bad_image_and_text_prompts_exit_2(tmp_path: Path, chair_ply: Path) -> N
         proc = meshrag(home, "generate", *args, check=False)
         assert proc.returncode == 2, (args, proc.stderr)
         assert message in proc.stderr, (args, proc.stderr)
+
+
+def test_edit_removes_a_part_and_refuses_a_stale_base(tmp_path: Path, chair_ply: Path) -> None:
+    home = tmp_path / "home"
+    first = json.loads(meshrag(home, "generate", str(chair_ply), "--json", "--quiet").stdout)
+    asset = first["asset"]
+    out = tmp_path / "v2.glb"
+    edit = json.loads(
+        meshrag(
+            home, "edit", asset, "--remove-part", "0", "--out", str(out), "--json", "--quiet"
+        ).stdout
+    )
+    assert (edit["version"], edit["parent"]) == (2, 1)
+    assert edit["kept"] == first["parts"] - 1 and edit["new_parts"] == 0
+    assert len(trimesh.load(out, file_type="glb").graph.nodes_geometry) == first["parts"] - 1
+    stale = meshrag(
+        home, "edit", asset, "--base", "1", "--remove-part", "1", "--quiet", check=False
+    )
+    assert stale.returncode == 1 and "no longer the head" in stale.stderr
+    branch = json.loads(
+        meshrag(
+            home,
+            "edit",
+            asset,
+            "--base",
+            "1",
+            "--remove-part",
+            "1",
+            "--branch",
+            "--json",
+            "--quiet",
+        ).stdout
+    )
+    assert (branch["version"], branch["parent"]) == (3, 1)
+    unknown = meshrag(home, "edit", asset, "--remove-part", "nope", check=False)
+    assert unknown.returncode == 2 and "part 'nope' is not in version 2" in unknown.stderr

@@ -12,7 +12,7 @@ import trimesh
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 
-from schemas import Conflict, GenerateRequest, JobState, PointCloudPrompt
+from schemas import Conflict, GenerateRequest, JobState, JobStatus, PointCloudPrompt
 from storage import repo
 from storage.db import Database
 from storage.models import AssetVersion, Base
@@ -135,6 +135,38 @@ def test_concurrent_compare_and_swap_on_postgres(pg_url: str) -> None:
     assert sorted(outcomes) == ["conflict"] * 9 + ["ok"]
     with db.session() as s:
         assert [v.number for v in repo.versions(s, asset_id)] == [1, 2]
+
+    # with branching, ten concurrent writers on the same (stale) base all land beside it
+    outcomes.clear()
+    barrier = threading.Barrier(10)
+
+    def branch(n: int) -> None:
+        barrier.wait()
+        with db.session() as s:
+            repo.commit_version(
+                s,
+                asset_id=asset_id,
+                job_id=None,
+                write_blobs=write(n),
+                stats={},
+                message=None,
+                expected_head=base.id,
+                branch_from=base.id,
+            )
+        outcomes.append("ok")
+
+    threads = [threading.Thread(target=branch, args=(n,)) for n in range(11, 21)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert outcomes == ["ok"] * 10
+    with db.session() as s:
+        rows = repo.versions(s, asset_id)
+        assert [v.number for v in rows] == list(range(1, 13))  # unique and gapless
+        assert all(v.parent_id == base.id for v in rows[2:])
+        head = repo.get_asset(s, asset_id).head_version_id
+        assert head == rows[1].id  # branches do not move the head
     db.dispose()
 
 
@@ -211,3 +243,50 @@ def test_image_and_text_jobs_run_distributed(dclient: Client, tmp_path: Path) ->
     assert [b.key for b in dclient.manifest(dclient.status(image_job).asset_id, 1).images] == [  # type: ignore[arg-type]
         v.blob.key for v in views
     ]
+
+
+def test_ten_concurrent_edit_jobs_of_one_base(dclient: Client, chair_ply: Path) -> None:
+    """Real workers: without branching one edit becomes the head and nine fail with a
+    conflict; with branching all ten become versions whose parent is the base."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from schemas import EditRequest, PartOps
+
+    prompt = dclient.upload_prompt(chair_ply)
+    st = dclient.wait(dclient.submit(GenerateRequest(prompt=prompt, seed=5)), timeout=180)
+    assert st.state is JobState.succeeded and st.result is not None, st.error
+    aid, parts = st.result.asset_id, st.result.parts
+    assert parts >= 2
+
+    def edits(branch: bool) -> list[JobStatus]:
+        requests = [
+            EditRequest(
+                asset_id=aid,
+                base_version=1,
+                guidance=PartOps(remove=[str(n % parts)]),
+                branch=branch,
+            )
+            for n in range(10)
+        ]
+        with ThreadPoolExecutor(10) as pool:
+            jobs = list(pool.map(dclient.submit, requests))
+        return [dclient.wait(j, timeout=180) for j in jobs]
+
+    plain = edits(branch=False)
+    won = [x for x in plain if x.state is JobState.succeeded]
+    lost = [x for x in plain if x.state is JobState.failed]
+    assert len(won) == 1 and len(lost) == 9, [x.state for x in plain]
+    for x in lost:
+        assert x.error is not None and x.error.code.value == "conflict"
+        assert "is no longer the head" in x.error.message
+    assert won[0].result is not None and won[0].result.version == 2
+    assert dclient.asset(aid).head == 2
+
+    branched = edits(branch=True)
+    assert all(x.state is JobState.succeeded for x in branched), [x.error for x in branched]
+    numbers = sorted(x.result.version for x in branched if x.result)
+    assert numbers == list(range(3, 13))
+    history = dclient.history(aid)
+    assert [v.number for v in history] == list(range(1, 13))  # unique and gapless
+    assert all(v.parent == 1 for v in history if v.number >= 2)
+    assert dclient.asset(aid).head == 2

@@ -63,7 +63,8 @@ def test_stale_base_is_a_conflict_and_writes_nothing(db: Database) -> None:
         asset_id = repo.create_asset(s, "a").id
     v1 = _commit(db, asset_id, 1)
     _commit(db, asset_id, 2)
-    with pytest.raises(Conflict, match="head moved"):
+    stale = r"base version 1 is no longer the head of asset .* \(the head is version 2\)"
+    with pytest.raises(Conflict, match=stale):
         _commit(db, asset_id, 3, expected=v1.id)
     with db.session() as s:
         assert [v.number for v in repo.versions(s, asset_id)] == [1, 2]

@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 from scipy.spatial import cKDTree
 
 from worker.pipeline.sampling import sample_mesh
@@ -47,6 +48,8 @@ __all__ = [
     "hausdorff",
     "normal_consistency",
     "normalize_pair",
+    "psnr",
+    "ssim",
 ]
 
 # 30k points a surface keeps one evaluate() of two ~10k-face meshes near 0.2 s on 2 cores.
@@ -281,3 +284,62 @@ def evaluate(
         edge_f_score=edge_f,
         faces=pred.n_faces,
     )
+
+
+# -- image metrics --------------------------------------------------------------------------
+
+#: SSIM's Gaussian window (Wang et al. 2004): σ = 1.5 pixels, 11 × 11 taps
+SSIM_SIGMA = 1.5
+SSIM_WINDOW = 11
+SSIM_K1 = 0.01
+SSIM_K2 = 0.03
+
+
+def _check_images(a: np.ndarray, b: np.ndarray) -> tuple[FloatArray, FloatArray]:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"images must have the same shape, got {a.shape} and {b.shape}")
+    if a.ndim not in (2, 3) or a.size == 0:
+        raise ValueError(f"images must be non-empty (h,w) or (h,w,c), got {a.shape}")
+    return a, b
+
+
+def psnr(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> float:
+    """a, b : (h,w) or (h,w,c) float -> 10 log10(data_range² / MSE) in dB; inf when equal."""
+    a, b = _check_images(a, b)
+    if data_range <= 0:
+        raise ValueError(f"data_range must be > 0, got {data_range}")
+    mse = float(np.mean((a - b) ** 2))
+    if mse == 0.0:
+        return float("inf")
+    return float(10.0 * np.log10(data_range**2 / mse))
+
+
+def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> float:
+    """a, b : (h,w) or (h,w,c) float -> mean structural similarity (Wang et al. 2004).
+
+    Local means, variances and covariance under a Gaussian window (σ 1.5, 11 taps,
+    per channel), C1 = (K1·L)², C2 = (K2·L)² with K1 0.01, K2 0.03, L = ``data_range``;
+    the SSIM map is averaged over all pixels and channels. 1 for identical images.
+    Pixels within half a window of the border see a reflected image.
+    """
+    a, b = _check_images(a, b)
+    if data_range <= 0:
+        raise ValueError(f"data_range must be > 0, got {data_range}")
+    if a.ndim == 2:
+        a, b = a[:, :, None], b[:, :, None]
+    # truncate so that the filter has SSIM_WINDOW taps: radius = truncate·σ = 5
+    truncate = (SSIM_WINDOW // 2) / SSIM_SIGMA
+    sigma = (SSIM_SIGMA, SSIM_SIGMA, 0.0)  # no blur across channels
+
+    def blur(x: FloatArray) -> FloatArray:
+        return np.asarray(gaussian_filter(x, sigma, mode="reflect", truncate=truncate))
+
+    mu_a, mu_b = blur(a), blur(b)
+    var_a = blur(a * a) - mu_a**2
+    var_b = blur(b * b) - mu_b**2
+    cov = blur(a * b) - mu_a * mu_b
+    c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
+    num = (2 * mu_a * mu_b + c1) * (2 * cov + c2)
+    den = (mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2)
+    return float(np.mean(num / den))

@@ -56,11 +56,24 @@ class ImageView:
 @dataclass(frozen=True)
 class LiftResult:
     """structure on the grid; surface : the mesh (same frame) the prompt cloud is sampled
-    from; meta : small facts for the job's stats (template name, views used, …)."""
+    from; meta : small facts for the job's stats (template name, views used, …).
+
+    ``to_world`` = (centre (3,), scale) places the grid in the cameras' world, world =
+    centre + scale · grid, when the views fix an absolute frame (explicit cameras with a
+    scale, or perspective); None when they do not (named views, text).
+    """
 
     structure: SparseStructure
     surface: MeshData
     meta: dict[str, str | float | int] = field(default_factory=dict)
+    to_world: tuple[tuple[float, float, float], float] | None = None
+
+    def world_surface(self) -> MeshData:
+        """The surface in the world frame (the grid frame when there is none)."""
+        if self.to_world is None:
+            return self.surface
+        centre, scale = self.to_world
+        return MeshData(np.asarray(centre) + scale * self.surface.vertices, self.surface.faces)
 
 
 class Lifter(Protocol):

@@ -180,11 +180,15 @@ def rectilinearity(mask: Mask) -> float:
     return float((w * aligned).sum() / w.sum())
 
 
-def inflate(mask: Mask, camera: Camera, resolution: int, mode: str = "round") -> NDArray[np.bool_]:
-    """One view's silhouette given depth -> (r,r,r) bool in the normalized grid.
+def inflate(
+    mask: Mask, camera: Camera, resolution: int, mode: str = "round"
+) -> tuple[NDArray[np.bool_], tuple[tuple[float, float, float], float]]:
+    """One view's silhouette given depth -> ((r,r,r) bool in the normalized grid, its
+    placement (centre, scale) in the camera's world).
 
     The view is taken as orthographic; the grid is laid out so the silhouette's box (and
-    the depth the inflation gives it) fills it, longest side spanning ``r − 2`` cells.
+    the depth the inflation gives it) fills it, longest side spanning ``r − 2`` cells,
+    centred on the camera's axis plane through the view's centre.
     """
     from scipy import ndimage
 
@@ -229,7 +233,11 @@ def inflate(mask: Mask, camera: Camera, resolution: int, mode: str = "round") ->
     out = np.zeros((r, r, r), dtype=bool)
     wi = np.rint(world).astype(np.int64)
     out[wi[:, 0], wi[:, 1], wi[:, 2]] = True
-    return out
+    # the grid's centre sits on the crop's centre pixel, in the plane through camera.center
+    centre_px = np.array([[cols.min() + w_px / 2, rows.min() + h_px / 2]])
+    centre = camera.unproject(centre_px, np.array([camera.distance]))[0]
+    scale = float(r * px_per_cell * camera.pixel_footprint(camera.distance))
+    return out, (tuple(float(c) for c in centre), scale)  # type: ignore[return-value]
 
 
 class VisualHullLifter:
@@ -267,13 +275,16 @@ class VisualHullLifter:
             side = longest * r / (r - 2)  # one free cell each side
             occ = carve(ms, cs, r, center, side)
             method = "carve"
+            placement = (tuple(float(c) for c in center), side)
         else:
             pick = known[0] if known else 0
             mask, cam = shrunk[pick]
             mode = cfg.inflation
             if mode == "auto":
                 mode = "extrude" if rectilinearity(mask) >= cfg.rectilinear else "round"
-            occ = inflate(mask, cam if views[pick].known else Camera.view("front", 1), r, mode)
+            occ, placement = inflate(
+                mask, cam if views[pick].known else Camera.view("front", 1), r, mode
+            )
             method = f"inflate-{mode}"
             carve_views = [pick]
         if not occ.any():
@@ -281,8 +292,15 @@ class VisualHullLifter:
                 "the views' silhouettes do not intersect: nothing is left after carving"
             )
         structure = SparseStructure.from_occupancy(occ)
+        used = [views[i] for i in carve_views]
+        # a frame is absolute when every view used knows its scale (not a shared guess)
+        absolute = all(
+            v.known and (v.camera.projection == "perspective" or v.camera.ortho_scale is not None)
+            for v in used
+        )
         return LiftResult(
             structure=structure,
             surface=surface_mesh(structure),
             meta={"method": method, "views_used": len(carve_views), "voxels": len(structure)},
+            to_world=placement if absolute else None,  # type: ignore[arg-type]
         )

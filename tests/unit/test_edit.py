@@ -1,0 +1,244 @@
+"""Incremental editing: the pure steps (align, explain, specks) and edit jobs (embedded)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas import Conflict, EditRequest, GenerateRequest, JobState, PartOps
+from schemas.errors import InvalidRequest, NotFound
+from storage.models import AssetVersion
+from worker.client import Client
+from worker.config import Settings
+from worker.pipeline.edit import align_base, drop_specks, explained, residual_of, sample_parts
+from worker.pipeline.retrieve import apply_transform
+from worker.pipeline.samples import chair, chair_boxes, sample_surface, write_ply
+from worker.pipeline.types import MeshData, PointCloud
+
+
+def _box_mesh(lo: tuple[float, ...], hi: tuple[float, ...]) -> MeshData:
+    import trimesh
+
+    lo_a, hi_a = np.asarray(lo), np.asarray(hi)
+    m = trimesh.creation.box(extents=hi_a - lo_a)
+    m.apply_translation((lo_a + hi_a) / 2)
+    return MeshData(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+
+
+# -- pure steps ---------------------------------------------------------------------------
+
+
+def test_identity_wins_when_the_guidance_is_in_the_base_frame() -> None:
+    """The base is the seat of a chair whose guidance is the whole chair: the box start
+    would stretch the seat over the chair; the identity must be kept."""
+    seat = _box_mesh((-0.3, 0.0, -0.3), (0.3, 0.05, 0.3))
+    back = _box_mesh((-0.3, 0.05, 0.25), (0.3, 0.6, 0.3))
+    guidance = sample_parts([seat, back], 6000, seed=1)
+    base = sample_parts([seat], 2000, seed=2)
+    a = align_base(base, guidance)
+    assert a.start == "identity"
+    np.testing.assert_allclose(a.transform, np.eye(4), atol=0.02)
+
+
+def test_the_box_start_recovers_a_rescaled_frame() -> None:
+    """Guidance in another frame (scaled 2×, shifted), base the whole object: box wins."""
+    parts = [
+        _box_mesh((-0.3, 0.0, -0.3), (0.3, 0.05, 0.3)),
+        _box_mesh((-0.3, 0.05, 0.25), (0.3, 0.6, 0.3)),
+    ]
+    base = sample_parts(parts, 3000, seed=3)
+    moved = [MeshData(2.0 * p.vertices + [1.0, -0.5, 0.2], p.faces) for p in parts]
+    guidance = sample_parts(moved, 6000, seed=4)
+    a = align_base(base, guidance)
+    assert a.start == "box"
+    probe = np.array([[0.1, 0.2, 0.3], [-0.2, 0.0, 0.1]])
+    np.testing.assert_allclose(
+        apply_transform(probe, a.transform), 2.0 * probe + [1.0, -0.5, 0.2], atol=0.02
+    )
+
+
+def test_explained_mask_uses_the_threshold_of_the_box_diagonal() -> None:
+    guidance = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0], [0.5, 0.5, 0]])
+    base = np.array([[0.0, 0, 0.01], [1.0, 0, 0.05]])
+    diag = np.sqrt(2)
+    mask = explained(guidance, base, threshold=0.02 / diag)  # 0.02 in absolute units
+    assert mask.tolist() == [True, False, False, False]
+    assert explained(guidance, base, threshold=0.06 / diag).tolist() == [True, True, False, False]
+
+
+def test_specks_are_dropped_and_regions_kept() -> None:
+    rng = np.random.default_rng(0)
+    region = rng.uniform(0, 0.2, (400, 3))
+    speck = rng.uniform(0, 0.01, (10, 3)) + 0.8
+    background = rng.uniform(0, 1, (2000, 3))
+    pts = np.concatenate([region, speck, background])
+    keep = np.zeros(len(pts), bool)
+    keep[: len(region) + len(speck)] = True
+    out = drop_specks(pts, keep, min_points=48)
+    assert out[: len(region)].all()
+    assert not out[len(region) : len(region) + len(speck)].any()
+    assert not out[len(region) + len(speck) :].any()
+
+
+def test_residual_is_what_the_base_does_not_explain() -> None:
+    boxes = list(chair_boxes(0).values())
+    meshes = [_box_mesh(lo, hi) for lo, hi in boxes]
+    guidance = sample_parts(meshes, 8000, seed=5)
+    base = meshes[: len(meshes) // 2]
+    r = residual_of(base, guidance, threshold=0.02, min_points=32, seed=0)
+    missing = sample_parts(meshes[len(meshes) // 2 :], 4000, seed=6).points
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(missing).query(guidance.points[r.residual])
+    assert np.median(d) < 0.02  # the residual lies on the missing parts
+    assert 0.2 < r.residual_share < 0.8
+
+
+# -- edit jobs ----------------------------------------------------------------------------
+
+
+@pytest.fixture
+def client(settings: Settings) -> Client:
+    return Client(settings)
+
+
+def _cloud_prompt(client: Client, cloud: PointCloud, name: str = "p.ply"):  # type: ignore[no-untyped-def]
+    return client.upload_prompt(write_ply(cloud), filename=name)
+
+
+def _half_chair(client: Client) -> tuple[object, PointCloud, PointCloud]:
+    """Version 1 from half a chair's boxes: (status, the full cloud, the removed half)."""
+    boxes = list(chair_boxes(0).values())
+    meshes = [_box_mesh(lo, hi) for lo, hi in boxes]
+    full = sample_parts(meshes, 8192, seed=0)
+    half = sample_parts(meshes[: len(meshes) // 2], 4096, seed=1)
+    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, half))), 120)
+    assert st.state is JobState.succeeded, st.error
+    return st, full, half
+
+
+def _part_bytes(client: Client, asset: object, version: int) -> dict[str, bytes]:
+    m = client.manifest(asset, version)  # type: ignore[arg-type]
+    return {p.part_id: client.rt.blobs.get(p.mesh) for p in m.parts}
+
+
+def test_a_point_cloud_edit_keeps_the_base_and_generates_only_the_residual(
+    client: Client,
+) -> None:
+    st, full, _ = _half_chair(client)
+    assert st.result is not None  # type: ignore[attr-defined]
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    before = _part_bytes(client, aid, 1)
+    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, full, "full.ply"))
+    est = client.wait(client.submit(edit), 120)
+    assert est.state is JobState.succeeded, est.error
+    assert est.result is not None and (est.result.version, est.result.parent_version) == (2, 1)
+    after = _part_bytes(client, aid, 2)
+    assert set(before) <= set(after)  # every base part kept ...
+    assert all(after[k] == v for k, v in before.items())  # ... byte for byte
+    m2 = client.manifest(aid, 2)
+    assert m2.base_version == 1 and m2.edit is not None
+    assert m2.edit["alignment_start"] == "identity"
+    assert 0 < m2.edit["residual_points"] < m2.edit["guidance_points"]
+    assert m2.edit["new_parts"] == len(after) - len(before) > 0
+    # the new version covers the whole chair
+    from worker.pipeline.metrics import f_score
+    from worker.pipeline.sampling import sample_mesh
+
+    glb = client.export(aid, client.settings.home / "v2.obj", version=2)
+    import trimesh
+
+    mesh = trimesh.load(glb, force="mesh")
+    pts = sample_mesh(
+        MeshData(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)),
+        8000,
+        np.random.default_rng(0),
+    )[0]
+    assert f_score(pts, full.points, 0.03) > 0.8
+
+
+def test_part_operations_remove_regenerate_add(client: Client) -> None:
+    st, _, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    m1 = client.manifest(aid, 1)
+    assert len(m1.parts) >= 2
+    drop, redo = m1.parts[0].part_id, str(m1.parts[1].index)
+    ops = PartOps(remove=[drop], regenerate=[redo], generator="hull", seed=7)
+    est = client.wait(client.submit(EditRequest(asset_id=aid, guidance=ops)), 120)
+    assert est.state is JobState.succeeded, est.error
+    m2 = client.manifest(aid, 2)
+    ids = [p.part_id for p in m2.parts]
+    assert drop not in ids and m1.parts[1].part_id not in ids
+    kept = {p.part_id for p in m1.parts[2:]}
+    assert kept <= set(ids)
+    new = [p for p in m2.parts if p.part_id not in kept]
+    assert len(new) == 1 and new[0].generator == "hull" and new[0].seed == 7
+    # add a region given as points; only it is generated
+    extra = sample_surface(chair(3), 2000, seed=9)
+    shifted = PointCloud(extra.points + np.array([3.0, 0.0, 0.0]), extra.normals)
+    add = PartOps(add=_cloud_prompt(client, shifted, "extra.ply"))
+    est3 = client.wait(client.submit(EditRequest(asset_id=aid, guidance=add)), 120)
+    assert est3.state is JobState.succeeded, est3.error
+    m3 = client.manifest(aid, 3)
+    assert {p.part_id for p in m2.parts} <= {p.part_id for p in m3.parts}
+    added = [p for p in m3.parts if p.part_id not in {q.part_id for q in m2.parts}]
+    assert added and all(np.asarray(p.transform)[0, 3] > 2.0 for p in added)
+    # remove-only: nothing generated
+    only = PartOps(remove=[added[0].part_id])
+    est4 = client.wait(client.submit(EditRequest(asset_id=aid, guidance=only)), 60)
+    assert est4.state is JobState.succeeded, est4.error
+    assert est4.result is not None and est4.result.parts == len(m3.parts) - 1
+    assert "generate" not in est4.result.stage_seconds
+
+
+def test_stale_base_conflicts_unless_it_branches_and_failures_leave_no_version(
+    client: Client,
+) -> None:
+    st, full, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    first = client.manifest(aid, 1).parts[0].part_id
+    ok = client.wait(client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=[first]))), 60)
+    assert ok.state is JobState.succeeded and ok.result is not None and ok.result.version == 2
+    stale = EditRequest(asset_id=aid, base_version=1, guidance=PartOps(remove=[first]))
+    bad = client.wait(client.submit(stale), 60)
+    assert bad.state is JobState.failed and bad.error is not None
+    assert bad.error.code.value == "conflict"
+    assert "base version 1 is no longer the head" in bad.error.message
+    assert "(the head is version 2)" in bad.error.message
+    branched = client.wait(client.submit(stale.model_copy(update={"branch": True})), 60)
+    assert branched.state is JobState.succeeded, branched.error
+    assert branched.result is not None
+    assert (branched.result.version, branched.result.parent_version) == (3, 1)
+    assert client.asset(aid).head == 2  # a branch does not move the head
+    assert [(v.number, v.parent) for v in client.history(aid)] == [(1, None), (2, 1), (3, 1)]
+    # an edit that fails in the worker (its guidance blob vanished) leaves head and versions
+    head, versions = client.asset(aid).head, len(client.history(aid))
+    guidance = _cloud_prompt(client, full, "full.ply")
+    client.rt.blobs.delete(guidance.blob.key)
+    failed = client.wait(
+        client.submit(EditRequest(asset_id=aid, guidance=guidance), validate=False), 60
+    )
+    assert failed.state is JobState.failed and failed.error is not None
+    assert guidance.blob.key in failed.error.message
+    assert client.asset(aid).head == head and len(client.history(aid)) == versions
+    with client.rt.db.session() as s:
+        assert s.query(AssetVersion).filter_by(job_id=failed.job_id).count() == 0
+
+
+def test_bad_edits_are_refused_at_submit(client: Client) -> None:
+    st, _, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    with pytest.raises(InvalidRequest, match="part 'nope' is not in version 1; its parts are"):
+        client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=["nope"])))
+    with pytest.raises(NotFound, match="has no version 9"):
+        client.submit(EditRequest(asset_id=aid, base_version=9, guidance=PartOps(remove=["0"])))
+    import uuid
+
+    with pytest.raises(NotFound, match="does not exist"):
+        client.submit(EditRequest(asset_id=uuid.uuid4(), guidance=PartOps(remove=["0"])))
+    every = [str(p.index) for p in client.manifest(aid, 1).parts]
+    with pytest.raises(InvalidRequest, match="removes every part"):
+        client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=every)))
+    with pytest.raises(ValueError, match="at least one of remove, regenerate, add"):
+        PartOps()
+    assert Conflict  # the conflict error is part of the wire contract

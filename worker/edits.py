@@ -1,0 +1,252 @@
+"""The edit job's front stage with persistence around it (called by ``service.plan``).
+
+An edit job names its base version (resolved to a version id at submit) and one kind of
+guidance. Planning decides what is kept and what must be generated, and writes it on the
+job (``jobs.edit``): the alignment of the base onto the guidance, the kept parts (same
+mesh blobs and part ids, transforms composed with the alignment), and the cloud of the
+parts to generate. Generation and placement then run as for any job; ``service.finalize``
+adds the kept parts back and commits the version with the base as its expected head.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from schemas.errors import Conflict, InvalidRequest
+from schemas.jobs import Stage
+from schemas.prompts import ImagePrompt, PointCloudPrompt
+from schemas.requests import EditRequest, PartOps
+from schemas.results import PartManifest, VersionManifest
+from storage import repo
+from storage.blobs import BlobRef
+from worker.pipeline.types import FloatArray, MeshData, PointCloud
+
+
+@dataclass
+class EditPlan:
+    """What planning decided. cloud : the points to segment and generate (None: nothing);
+    presegmented : labels for ``cloud`` when the parts are already known (regenerate)."""
+
+    record: dict[str, Any]
+    cloud: PointCloud | None
+    presegmented: np.ndarray | None = None
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    lift_record: dict[str, Any] | None = None
+    blobs: list[BlobRef] = field(default_factory=list)
+
+
+def load_base(rt: Any, version_id: uuid.UUID) -> tuple[int, VersionManifest, list[MeshData]]:
+    """(number, manifest, placed part meshes) of the base version."""
+    from storage.models import AssetVersion
+    from worker.pipeline.assemble import mesh_from_bytes, place
+
+    with rt.db.session() as s:
+        version = s.get(AssetVersion, version_id)
+        if version is None:
+            raise InvalidRequest(f"base version {version_id} does not exist")
+        number, manifest_key = version.number, version.manifest_key
+    manifest = VersionManifest.model_validate_json(rt.blobs.get(manifest_key))
+    placed = [
+        place(mesh_from_bytes(rt.blobs.get(p.mesh)), np.asarray(p.transform, dtype=np.float64))
+        for p in manifest.parts
+    ]
+    return number, manifest, placed
+
+
+def resolve_parts(manifest: VersionManifest, refs: list[str]) -> list[int]:
+    """Positions in ``manifest.parts`` of parts named by part id or by index."""
+    by_id = {p.part_id: n for n, p in enumerate(manifest.parts) if p.part_id}
+    by_index = {str(p.index): n for n, p in enumerate(manifest.parts)}
+    out = []
+    for ref in refs:
+        pos = by_id.get(ref, by_index.get(ref))
+        if pos is None:
+            known = ", ".join(
+                f"{p.index} ({p.part_id[:8]})" if p.part_id else str(p.index)
+                for p in manifest.parts
+            )
+            raise InvalidRequest(
+                f"part {ref!r} is not in version {manifest.version}; its parts are: {known}"
+            )
+        out.append(pos)
+    return out
+
+
+def _compose(parts: list[PartManifest], alignment: FloatArray) -> list[dict[str, Any]]:
+    return [
+        p.model_copy(
+            update={"transform": (alignment @ np.asarray(p.transform, dtype=np.float64)).tolist()}
+        ).model_dump(mode="json")
+        for p in parts
+    ]
+
+
+def _guidance_cloud(
+    rt: Any, request: EditRequest, job_id: uuid.UUID
+) -> tuple[PointCloud, dict[str, float], dict[str, Any] | None, list[BlobRef]]:
+    """P_edited in the asset's frame (when the guidance fixes one): (cloud, seconds, lift
+    record, blobs written)."""
+    from worker.pipeline.io import CloudLimits, read_prompt
+    from worker.pipeline.stages import prepare_cloud
+
+    guidance = request.guidance
+    seconds: dict[str, float] = {}
+    if isinstance(guidance, PointCloudPrompt):
+        t0 = time.perf_counter()
+        limits = CloudLimits(
+            max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
+        )
+        cloud = read_prompt(
+            rt.blobs.get(guidance.blob),
+            guidance.format,
+            sample_points=guidance.sample_points,
+            seed=request.seed,
+            limits=limits,
+        )
+        cloud = prepare_cloud(cloud, guidance.sample_points, request.seed)
+        seconds[Stage.load] = time.perf_counter() - t0
+        return cloud, seconds, None, []
+    assert isinstance(guidance, ImagePrompt)
+    from worker.service import _lift, _progress
+
+    images = [rt.blobs.get(v.blob) for v in guidance.views]
+    _progress(rt, job_id, Stage.lift, 0.0, None)
+    t0 = time.perf_counter()
+    cloud, record, refs = _lift(
+        rt, guidance, request.lifter, request.lifter_config, request.seed, images
+    )
+    seconds[Stage.lift] = time.perf_counter() - t0
+    return cloud, seconds, record, refs
+
+
+def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UUID) -> EditPlan:
+    """Decide what the edit keeps and what it generates (see the module docstring)."""
+    from worker.pipeline.edit import residual_of, sample_parts
+
+    _check_base_is_head(rt, request, base_id)
+    number, manifest, placed = load_base(rt, base_id)
+    record: dict[str, Any] = {
+        "base_version": number,
+        "base_version_id": str(base_id),
+        "guidance": request.guidance.kind,
+        "explained": request.explained,
+        "generator": request.generator,
+        "seed": request.seed,
+    }
+    guidance = request.guidance
+    if isinstance(guidance, PartOps):
+        removed = resolve_parts(manifest, guidance.remove)
+        regenerated = resolve_parts(manifest, guidance.regenerate)
+        gone = set(removed) | set(regenerated)
+        kept = [p for n, p in enumerate(manifest.parts) if n not in gone]
+        record.update(
+            alignment=np.eye(4).tolist(),
+            kept=_compose(kept, np.eye(4)),
+            removed=[manifest.parts[n].part_id or str(manifest.parts[n].index) for n in removed],
+            regenerated=[
+                manifest.parts[n].part_id or str(manifest.parts[n].index) for n in regenerated
+            ],
+        )
+        if guidance.generator:
+            record["generator"] = guidance.generator
+        if guidance.seed is not None:
+            record["seed"] = guidance.seed
+        clouds: list[PointCloud] = []
+        labels: list[np.ndarray] = []
+        for k, n in enumerate(regenerated):
+            points = max(256, manifest.parts[n].points or 0)
+            part_cloud = sample_parts([placed[n]], points, request.seed + k)
+            clouds.append(part_cloud)
+            labels.append(np.full(len(part_cloud), k, dtype=np.int64))
+        plan = EditPlan(record=record, cloud=None)
+        if guidance.add is not None:
+            add_cloud, seconds, _, _ = _guidance_cloud(
+                rt, request.model_copy(update={"guidance": guidance.add}), job_id
+            )
+            plan.stage_seconds.update(seconds)
+            record["added_points"] = len(add_cloud)
+            clouds.append(add_cloud)
+            labels.append(np.full(len(add_cloud), -1, dtype=np.int64))  # segmented later
+        if not clouds:
+            if not kept:
+                raise InvalidRequest("the edit removes every part: nothing would be left")
+            return plan
+        plan.cloud = PointCloud(
+            np.concatenate([c.points for c in clouds]),
+            np.concatenate([c.normals for c in clouds if c.normals is not None])
+            if all(c.normals is not None for c in clouds)
+            else None,
+        )
+        plan.presegmented = np.concatenate(labels)
+        return plan
+
+    cloud, seconds, lift_record, refs = _guidance_cloud(rt, request, job_id)
+    t0 = time.perf_counter()
+    residual = residual_of(
+        placed,
+        cloud,
+        threshold=request.explained,
+        min_points=request.min_residual_points,
+        seed=request.seed,
+    )
+    seconds["align"] = time.perf_counter() - t0
+    alignment = residual.alignment.transform
+    record.update(
+        alignment=alignment.tolist(),
+        alignment_start=residual.alignment.start,
+        alignment_residual=residual.alignment.residual,
+        kept=_compose(list(manifest.parts), alignment),
+        removed=[],
+        regenerated=[],
+        guidance_points=len(cloud),
+        explained_points=int(residual.explained.sum()),
+        residual_points=int(residual.residual.sum()),
+    )
+    plan = EditPlan(
+        record=record, cloud=None, stage_seconds=seconds, lift_record=lift_record, blobs=refs
+    )
+    if residual.residual.sum() >= max(64, request.min_residual_points):
+        plan.cloud = cloud.subset(residual.residual)
+    return plan
+
+
+def _check_base_is_head(rt: Any, request: EditRequest, base_id: uuid.UUID) -> None:
+    """Fail early (before generating) when the base is no longer the head and the edit
+    does not ask for a branch; the commit checks again (compare-and-swap) for races."""
+    from storage.models import Asset
+
+    if request.branch:
+        return
+    with rt.db.session() as s:
+        asset = s.get(Asset, request.asset_id)
+        if asset is not None and asset.head_version_id != base_id:
+            raise Conflict(
+                repo.head_moved_message(s, request.asset_id, base_id, asset.head_version_id)
+            )
+
+
+def check_edit(rt: Any, request: EditRequest) -> uuid.UUID:
+    """Submit-time checks of an edit; returns the base version's id.
+
+    The asset and base version exist; part operations name parts the base has.
+    """
+    with rt.db.session() as s:
+        version = repo.get_version(
+            s, request.asset_id, None if request.base_version == "head" else request.base_version
+        )
+        base_id, manifest_key = version.id, version.manifest_key
+    guidance = request.guidance
+    if isinstance(guidance, PartOps):
+        manifest = VersionManifest.model_validate_json(rt.blobs.get(manifest_key))
+        resolve_parts(manifest, guidance.remove + guidance.regenerate)
+        gone = set(guidance.remove) | set(guidance.regenerate)
+        if len(resolve_parts(manifest, sorted(gone))) == len(manifest.parts) and not (
+            guidance.add or guidance.regenerate
+        ):
+            raise InvalidRequest("the edit removes every part: nothing would be left")
+    return base_id

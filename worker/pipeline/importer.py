@@ -1,0 +1,206 @@
+"""Import: an existing mesh file -> parts (a mesh in its own frame and where it sits).
+
+Two ways to find the parts, in this order:
+
+- **scene nodes** — a GLB/glTF with two or more triangle-mesh nodes gives one part per node:
+  the node's geometry as stored (its own frame) and the node's world transform (4,4);
+- **connected components** — anything else (one node, or OBJ/PLY/STL/OFF) is flattened to
+  one mesh in its world frame, its coincident vertices merged, and split into the components
+  trimesh's ``split(only_watertight=False)`` finds (faces joined by shared edges). A
+  component under ``min_face_share`` of the faces (0.5%) is merged into the nearest kept
+  component (smallest distance from its vertex centroid to that component's bounding box),
+  and beyond ``max_parts`` kept components the smallest are merged the same way. These
+  parts have the identity transform.
+
+Plain functions on trimesh objects and numpy arrays: no database, no blobs.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worker.pipeline.types import FloatArray, IntArray, MeshData
+
+#: Mesh formats import reads (by file extension).
+IMPORT_FORMATS = ("glb", "gltf", "obj", "ply", "stl", "off")
+#: Formats whose scene nodes become parts; other formats are split into components.
+SCENE_FORMATS = ("glb", "gltf")
+
+MIN_FACE_SHARE = 0.005
+MAX_PARTS = 256
+
+
+def import_format(filename: str) -> str:
+    """The import format of ``filename`` from its extension; ValueError if not a mesh."""
+    base = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    ext = base.rsplit(".", 1)[-1].lower() if "." in base.strip(".") else ""
+    if ext not in IMPORT_FORMATS:
+        what = f"extension {ext!r}" if ext else "no extension"
+        raise ValueError(
+            f"cannot import {filename!r}: {what}; mesh formats are {', '.join(IMPORT_FORMATS)}"
+        )
+    return ext
+
+
+def load_mesh_file(data: bytes, fmt: str) -> Any:
+    """File bytes -> a ``trimesh.Scene`` (GLB/glTF) or ``trimesh.Trimesh`` (the others).
+
+    Vertices are kept as stored (no processing). ValueError for anything unreadable.
+    """
+    import trimesh
+
+    if not data:
+        raise ValueError(f"empty file: the {fmt} mesh has 0 bytes")
+    try:
+        if fmt in SCENE_FORMATS:
+            loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="scene")
+        else:
+            loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many kinds for bad bytes
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise ValueError(f"could not read the file as a {fmt} mesh: {why}") from None
+    if not isinstance(loaded, trimesh.Scene | trimesh.Trimesh):
+        raise ValueError(f"could not read the file as a {fmt} mesh: got {type(loaded).__name__}")
+    return loaded
+
+
+def split_parts(
+    scene_or_path: Any,
+    *,
+    min_face_share: float = MIN_FACE_SHARE,
+    max_parts: int = MAX_PARTS,
+) -> list[tuple[MeshData, FloatArray]]:
+    """The parts of a mesh file, a ``trimesh.Scene`` or a ``trimesh.Trimesh``.
+
+    Returns ``[(mesh, transform), ...]``: mesh vertices (v,3) float64 and faces (f,3) int64
+    in the part's own frame; transform (4,4) float64, part frame -> asset. Scene nodes
+    first (two or more mesh nodes), else connected components (module docstring).
+    ValueError when there is no triangle, or a coordinate is NaN/inf.
+    """
+    import trimesh
+
+    source = scene_or_path
+    if isinstance(source, str | Path):
+        path = Path(source)
+        source = load_mesh_file(path.read_bytes(), import_format(path.name))
+    if isinstance(source, trimesh.Scene):
+        nodes = _mesh_nodes(source)
+        if len(nodes) >= 2:
+            for _, t in nodes:
+                if not np.all(np.isfinite(t)):
+                    raise ValueError("a scene node has a NaN/inf transform")
+            return [(_checked(m), t) for m, t in nodes]
+        flat = [_placed(m, t) for m, t in nodes]
+        if not flat:
+            raise ValueError("the file holds no triangles")
+        whole = MeshData(
+            np.concatenate([m.vertices for m in flat]),
+            np.concatenate(_offset_faces(flat)),
+        )
+    elif isinstance(source, trimesh.Trimesh):
+        whole = MeshData(
+            np.asarray(source.vertices, np.float64), np.asarray(source.faces, np.int64)
+        )
+    else:
+        raise ValueError(f"cannot split a {type(source).__name__}: give a path, Scene or Trimesh")
+    whole = _checked(whole)
+    identity = np.eye(4)
+    return [(m, identity.copy()) for m in components(whole, min_face_share, max_parts)]
+
+
+def components(
+    mesh: MeshData, min_face_share: float = MIN_FACE_SHARE, max_parts: int = MAX_PARTS
+) -> list[MeshData]:
+    """Split ``mesh`` (vertices (v,3), faces (f,3)) into its edge-connected components.
+
+    Coincident vertices are merged first (so a seam of duplicated vertices does not split a
+    part). Components under ``min_face_share`` of the faces, and any beyond the
+    ``max_parts`` largest, are merged into their nearest kept component. Returned in the
+    order of their first face in ``mesh``.
+    """
+    import trimesh
+
+    if max_parts < 1:
+        raise ValueError(f"max_parts must be at least 1, got {max_parts}")
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, validate=False)
+    tm.merge_vertices(merge_tex=True, merge_norm=True)
+    faces = np.asarray(tm.faces, np.int64)
+    vertices = np.asarray(tm.vertices, np.float64)
+    groups = [
+        np.sort(np.asarray(g, np.int64))
+        for g in trimesh.graph.connected_components(
+            tm.face_adjacency, nodes=np.arange(len(faces)), min_len=1
+        )
+    ]
+    groups.sort(key=lambda g: int(g[0]))
+    sizes = np.array([len(g) for g in groups])
+    by_size = np.argsort(-sizes, kind="stable")
+    big = [int(i) for i in by_size if sizes[i] >= min_face_share * len(faces)][:max_parts]
+    if not big:  # every component is tiny: keep the largest ones
+        big = [int(i) for i in by_size[:max_parts]]
+    kept = set(big)
+    members: dict[int, list[IntArray]] = {i: [groups[i]] for i in big}
+    boxes = {}
+    for i in big:
+        used = vertices[np.unique(faces[groups[i]])]
+        boxes[i] = (used.min(axis=0), used.max(axis=0))
+    for i, g in enumerate(groups):
+        if i in kept:
+            continue
+        centroid = vertices[np.unique(faces[g])].mean(axis=0)
+        nearest = min(big, key=lambda k: _box_distance(centroid, *boxes[k]))
+        members[nearest].append(g)
+    out = []
+    for i in sorted(big, key=lambda k: int(groups[k][0])):
+        out.append(_submesh(vertices, faces, np.sort(np.concatenate(members[i]))))
+    return out
+
+
+def _box_distance(point: FloatArray, lo: FloatArray, hi: FloatArray) -> float:
+    """Distance from point (3,) to the axis-aligned box [lo, hi] (0 inside)."""
+    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - point, point - hi))))
+
+
+def _submesh(vertices: FloatArray, faces: IntArray, face_index: IntArray) -> MeshData:
+    """The faces ``face_index`` with only the vertices they use, renumbered."""
+    used, inverse = np.unique(faces[face_index], return_inverse=True)
+    return MeshData(np.ascontiguousarray(vertices[used]), inverse.reshape(-1, 3).astype(np.int64))
+
+
+def _mesh_nodes(scene: Any) -> list[tuple[MeshData, FloatArray]]:
+    """(geometry in its own frame, world transform (4,4)) of each triangle-mesh node of
+    ``scene``, sorted by node name; point clouds, paths and empty meshes are skipped."""
+    import trimesh
+
+    out = []
+    for node in sorted(scene.graph.nodes_geometry):
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry.get(geom_name)
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue
+        mesh = MeshData(np.asarray(geom.vertices, np.float64), np.asarray(geom.faces, np.int64))
+        out.append((mesh, np.asarray(transform, np.float64).copy()))
+    return out
+
+
+def _placed(mesh: MeshData, transform: FloatArray) -> MeshData:
+    from worker.pipeline.assemble import place
+
+    return place(mesh, transform)
+
+
+def _offset_faces(meshes: list[MeshData]) -> list[IntArray]:
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
+    return [m.faces + int(o) for m, o in zip(meshes, offsets, strict=True)]
+
+
+def _checked(mesh: MeshData) -> MeshData:
+    if mesh.n_faces == 0:
+        raise ValueError("the file holds no triangles")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError("the mesh has NaN/inf vertex coordinates")
+    return mesh
