@@ -338,6 +338,67 @@ def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any]) -> N
     )
 
 
+def request_cancel(session: Session, job_id: uuid.UUID) -> str:
+    """Cancel a job: a queued one at once (no worker has it), a running one cooperatively
+    (its worker stops at the next stage or batch). Returns the job's state afterwards."""
+    job = get_job(session, job_id, lock=True)
+    if job.status in FINISHED:
+        return job.status
+    if job.status == JobState.queued.value:
+        cancel_job(session, job_id)
+        return JobState.canceled.value
+    session.execute(
+        update(Job).where(Job.id == job_id).values(cancel_requested=True, updated_at=utcnow())
+    )
+    return job.status
+
+
+def cancel_job(session: Session, job_id: uuid.UUID) -> bool:
+    """Mark the job canceled unless it already finished. Returns whether it changed."""
+    res = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status.not_in(FINISHED))
+        .values(
+            status=JobState.canceled.value,
+            stage=None,
+            finished_at=utcnow(),
+            updated_at=utcnow(),
+        )
+    )
+    return bool(res.rowcount)  # type: ignore[attr-defined]
+
+
+def stale_jobs(session: Session, older_than: Any) -> list[Job]:
+    """Running jobs whose row has not moved since ``older_than`` (a datetime)."""
+    return list(
+        session.scalars(
+            select(Job).where(Job.status == JobState.running.value, Job.updated_at < older_than)
+        ).all()
+    )
+
+
+def count_part_attempt(
+    session: Session, job_id: uuid.UUID, indices: Sequence[int]
+) -> dict[int, int]:
+    """One more delivery of these parts' generation; returns index -> attempts now."""
+    session.execute(
+        update(Part)
+        .where(Part.job_id == job_id, Part.index.in_(list(indices)))
+        .values(attempts=Part.attempts + 1)
+    )
+    rows = session.execute(
+        select(Part.index, Part.attempts).where(
+            Part.job_id == job_id, Part.index.in_(list(indices))
+        )
+    ).all()
+    return {int(index): int(attempts) for index, attempts in rows}
+
+
+def touch_job(session: Session, job_id: uuid.UUID) -> None:
+    """Mark the job as having moved now (a requeue restarts its clock)."""
+    session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow()))
+
+
 def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:
     """Mark the job failed unless it already finished. Returns whether it changed."""
     res = session.execute(

@@ -253,6 +253,47 @@ def cmd_edit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_cancel(args: argparse.Namespace) -> int:
+    st = _client(Settings.from_env()).cancel(args.job)
+    print(st.model_dump_json() if args.json else f"{st.job_id} {st.state.value}")
+    return 0
+
+
+def cmd_reap(args: argparse.Namespace) -> int:
+    found = _client(Settings.from_env()).reap(args.stale_after, requeue=not args.no_requeue)
+    if args.json:
+        print(json.dumps([{"job": str(j), "action": a} for j, a in found]))
+    else:
+        for job, action in found:
+            print(f"{job} {action}")
+    return 0
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    from worker.ops import health
+
+    report = health(_client(Settings.from_env()).rt, timeout=args.timeout)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for c in report["checks"]:
+            state = "ok" if c["ok"] else "FAIL"
+            print(f"{c['name']:<9} {state:<4} {c.get('detail') if c['ok'] else c['error']}")
+    return 0 if report["ok"] else 1
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from worker.ops import metrics_text, serve_metrics
+
+    rt = _client(Settings.from_env()).rt
+    if args.serve:
+        print(f"serving Prometheus metrics on :{args.serve}/metrics", file=sys.stderr)
+        serve_metrics(rt, args.serve)
+        return 0
+    sys.stdout.write(metrics_text(rt))
+    return 0
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
     settings = Settings.from_env()
     if settings.embedded:
@@ -716,6 +757,26 @@ def parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="one JSON line naming the new version and its parent"
     )
     p.set_defaults(func=cmd_edit)
+
+    p = sub.add_parser("cancel", help="stop a job (queued: at once; running: at its next stage)")
+    p.add_argument("job")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_cancel)
+
+    p = sub.add_parser("reap", help="requeue or fail running jobs that stopped moving")
+    p.add_argument("--stale-after", type=float, help="seconds (default MESHRAG_STALE_AFTER_S)")
+    p.add_argument("--no-requeue", action="store_true", help="fail them instead of requeueing")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reap)
+
+    p = sub.add_parser("health", help="can this deployment take jobs? (exit 0 yes, 1 no)")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for workers")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_health)
+
+    p = sub.add_parser("metrics", help="Prometheus metrics: print once, or --serve PORT")
+    p.add_argument("--serve", type=int, metavar="PORT")
+    p.set_defaults(func=cmd_metrics)
 
     p = sub.add_parser("status", help="a job's state, stage and progress")
     p.add_argument("job")

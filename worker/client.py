@@ -349,6 +349,30 @@ class Client:
             TASK_PLAN, args=[str(job_id)], queue="front", priority=priority, ignore_result=True
         )
 
+    def cancel(self, job_id: uuid.UUID | str) -> JobStatus:
+        """Ask a job to stop. A queued job ends CANCELED at once; a running one at its
+        worker's next stage or batch; a finished one is left as it is. No version is made."""
+        from worker.service import cancel
+
+        cancel(self.rt, uuid.UUID(str(job_id)))
+        return self.status(job_id)
+
+    def reap(
+        self, stale_after_s: float | None = None, requeue: bool = True
+    ) -> list[tuple[uuid.UUID, str]]:
+        """Requeue (while attempts are left, distributed mode) or fail the running jobs
+        that have not moved for ``stale_after_s`` (default MESHRAG_STALE_AFTER_S)."""
+        from worker.service import reap
+
+        def again(job_id: uuid.UUID) -> None:
+            with self.rt.db.session() as s:
+                priority = repo.get_job(s, job_id).priority
+            self._dispatch(job_id, priority)
+
+        return reap(
+            self.rt, stale_after_s, again if requeue and not self.settings.embedded else None
+        )
+
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
         jid = uuid.UUID(str(job_id))
         with self.rt.db.session() as s:

@@ -9,6 +9,9 @@
 | MESHRAG_RESULT_BACKEND | the broker URL (chords need a result backend)            |
 | MESHRAG_MAX_POINTS     | 2,000,000 points per prompt                              |
 | MESHRAG_MAX_PROMPT_MB  | 512 MiB per prompt file                                  |
+| MESHRAG_MAX_ATTEMPTS   | 3 deliveries of a job's plan (or of a part's generation)  |
+|                        | before it fails: a message that kills its worker stops   |
+| MESHRAG_STALE_AFTER_S  | 3600: a running job without progress this long is reaped |
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ class Settings:
     result_backend: str | None
     max_points: int = 2_000_000
     max_prompt_bytes: int = 512 * 2**20
+    max_attempts: int = 3
+    stale_after_s: float = 3600.0
 
     @property
     def embedded(self) -> bool:
@@ -49,10 +54,15 @@ class Settings:
         try:
             max_points = int(env.get("MESHRAG_MAX_POINTS") or 2_000_000)
             max_bytes = int(float(env.get("MESHRAG_MAX_PROMPT_MB") or 512) * 2**20)
+            max_attempts = int(env.get("MESHRAG_MAX_ATTEMPTS") or 3)
+            stale_after = float(env.get("MESHRAG_STALE_AFTER_S") or 3600)
         except ValueError as exc:
             raise ValueError(
-                f"MESHRAG_MAX_POINTS / MESHRAG_MAX_PROMPT_MB must be numbers: {exc}"
+                "MESHRAG_MAX_POINTS / MESHRAG_MAX_PROMPT_MB / MESHRAG_MAX_ATTEMPTS / "
+                f"MESHRAG_STALE_AFTER_S must be numbers: {exc}"
             ) from None
+        if max_attempts < 1 or stale_after <= 0:
+            raise ValueError("MESHRAG_MAX_ATTEMPTS must be >= 1 and MESHRAG_STALE_AFTER_S > 0")
         return cls(
             home=home,
             database_url=database_url,
@@ -61,4 +71,6 @@ class Settings:
             result_backend=result_backend,
             max_points=max_points,
             max_prompt_bytes=max_bytes,
+            max_attempts=max_attempts,
+            stale_after_s=stale_after,
         )

@@ -127,10 +127,21 @@ def plan(
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return None
+        if job.cancel_requested:
+            repo.cancel_job(s, job_id)
+            return None
         request = _request(job.kind, job.request)
         base_id = job.base_version_id
+        attempts = job.attempts + 1
         if not repo.start_stage(s, job_id, Stage.load, 0.0, new_attempt=True):
             return None
+    if attempts > rt.settings.max_attempts:
+        raise GenerationFailed(
+            f"gave up after {attempts - 1} attempts: the job's first task was delivered "
+            f"{attempts} times (each earlier delivery lost its worker or was requeued); "
+            f"the limit is MESHRAG_MAX_ATTEMPTS={rt.settings.max_attempts}",
+            stage=Stage.load,
+        )
     if on_progress is not None:
         on_progress(Stage.load, 0.0)
     edit_record: dict[str, Any] | None = None
@@ -333,6 +344,9 @@ def generate_batch(
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return {"batch": batch, "status": "skipped", "parts": []}
+        if job.cancel_requested:
+            repo.cancel_job(s, job_id)
+            return {"batch": batch, "status": "canceled", "parts": []}
         request = _request(job.kind, job.request)
         gen_name, gen_config, gen_seed = _generation(request, job.edit)
         todo = [
@@ -340,8 +354,40 @@ def generate_batch(
             for p in repo.parts_of(s, job_id, batch)
             if p.status != "done"
         ]
+        attempts = repo.count_part_attempt(s, job_id, [t[0] for t in todo]) if todo else {}
+    poisoned = [t for t in todo if attempts.get(t[0], 0) > rt.settings.max_attempts]
+    if poisoned:
+        # these parts were being generated each time a worker died: never again
+        message = (
+            f"generation was interrupted {rt.settings.max_attempts} times (its worker was "
+            "lost each time); the part is given up"
+        )
+        with rt.db.session() as s:
+            repo.update_parts(
+                s,
+                job_id,
+                {
+                    t[0]: {
+                        "status": "failed",
+                        "mesh_key": None,
+                        "faces": None,
+                        "error": message,
+                        "seconds": None,
+                    }
+                    for t in poisoned
+                },
+            )
+        todo = [t for t in todo if t not in poisoned]
     if not todo:
-        return {"batch": batch, "status": "done", "parts": []}
+        status = "failed" if poisoned else "done"
+        return {
+            "batch": batch,
+            "status": status,
+            "parts": [
+                {"index": t[0], "status": "failed", "mesh": None, "error": message}
+                for t in poisoned
+            ],
+        }
     clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
     generator = GENERATORS.get(gen_name).build(gen_config)
     batch_error = ""
@@ -435,6 +481,9 @@ def finalize(
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return JobResult.model_validate(job.result) if job.result else None
+        if job.cancel_requested:
+            repo.cancel_job(s, job_id)
+            return None
         request = _request(job.kind, job.request)
         edit = job.edit
         base_id = job.base_version_id
@@ -644,6 +693,53 @@ def _manifest_prompt(
         "structure": BlobRef.model_validate(lift["structure"]),
         "cloud": BlobRef.model_validate(lift["cloud"]),
     }
+
+
+# -- cancellation and the reaper ---------------------------------------------------------
+
+
+def cancel(rt: Runtime, job_id: uuid.UUID) -> str:
+    """Ask a job to stop: queued jobs end CANCELED at once, running ones at their next
+    stage or batch (no version is made). Returns the state now."""
+    with rt.db.session() as s:
+        return repo.request_cancel(s, job_id)
+
+
+def reap(
+    rt: Runtime,
+    stale_after_s: float | None = None,
+    requeue: Callable[[uuid.UUID], None] | None = None,
+) -> list[tuple[uuid.UUID, str]]:
+    """Find running jobs whose row has not moved for ``stale_after_s`` (default
+    MESHRAG_STALE_AFTER_S) — their worker was lost and no message is left to redeliver.
+    Each is requeued with ``requeue(job_id)`` while it has attempts left, else failed with
+    a message. Returns (job id, "requeued" | "failed") per job found."""
+    from datetime import timedelta
+
+    from storage.models import utcnow
+
+    limit = rt.settings.stale_after_s if stale_after_s is None else stale_after_s
+    cutoff = utcnow() - timedelta(seconds=limit)
+    out: list[tuple[uuid.UUID, str]] = []
+    with rt.db.session() as s:
+        stale = [(j.id, j.attempts, j.stage) for j in repo.stale_jobs(s, cutoff)]
+    for job_id, attempts, stage in stale:
+        if requeue is not None and attempts < rt.settings.max_attempts:
+            with rt.db.session() as s:
+                repo.touch_job(s, job_id)
+            requeue(job_id)
+            out.append((job_id, "requeued"))
+            continue
+        info = ErrorInfo(
+            code=ErrorCode.internal,
+            message=f"no progress for more than {limit:.0f} s in stage {stage} (its worker "
+            f"was lost); given up after {attempts} attempts",
+            stage=stage,
+        )
+        with rt.db.session() as s:
+            if repo.fail_job(s, job_id, info):
+                out.append((job_id, "failed"))
+    return out
 
 
 # -- failure ------------------------------------------------------------------------------

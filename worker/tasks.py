@@ -24,6 +24,44 @@ log = logging.getLogger("meshrag.tasks")
 T = TypeVar("T")
 _runtime: Runtime | None = None
 
+#: retries of a task that met a transient error (database, broker or network down)
+MAX_RETRIES = 8
+
+
+def transient_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean "try again soon", not "this job is bad": the database, the broker
+    or the network was unavailable."""
+    import redis.exceptions
+    import sqlalchemy.exc
+
+    return (
+        sqlalchemy.exc.OperationalError,
+        sqlalchemy.exc.InterfaceError,
+        sqlalchemy.exc.TimeoutError,
+        redis.exceptions.ConnectionError,
+        redis.exceptions.TimeoutError,
+        ConnectionError,
+        TimeoutError,
+    )
+
+
+def backoff(retries: int) -> float:
+    """Seconds before retry number ``retries + 1``: 0.5, 1, 2, 4, … capped at 30."""
+    return float(min(30.0, 0.5 * 2**retries))
+
+
+def _retry_transient(task: Any, exc: BaseException) -> None:
+    """Raise Celery's Retry for a transient error while retries are left."""
+    if isinstance(exc, transient_errors()) and task.request.retries < MAX_RETRIES:
+        log.warning(
+            "%s: transient %s, retry %d in %.1f s",
+            task.name,
+            type(exc).__name__,
+            task.request.retries + 1,
+            backoff(task.request.retries),
+        )
+        raise task.retry(exc=exc, countdown=backoff(task.request.retries), max_retries=MAX_RETRIES)
+
 
 def runtime() -> Runtime:
     """One Runtime per worker process (engines must not cross a fork)."""
@@ -40,10 +78,11 @@ def _fresh_runtime_after_fork(**_: Any) -> None:
 
 
 def _or_fail(
-    job_id: str, what: str, call: Callable[[Runtime, uuid.UUID], T]
+    task: Any, job_id: str, what: str, call: Callable[[Runtime, uuid.UUID], T]
 ) -> tuple[bool, T | None]:
-    """Run a stage: (True, its value), or on any error mark the job failed with the reason
-    and return (False, None).
+    """Run a stage: (True, its value); on a transient error retry the task with backoff;
+    on any other error (or retries spent) mark the job failed with the reason and return
+    (False, None).
 
     Bad input (a MeshragError) is the job's failure, not the worker's: no traceback logged.
     """
@@ -52,6 +91,7 @@ def _or_fail(
     try:
         return True, call(rt, jid)
     except Exception as exc:
+        _retry_transient(task, exc)
         service.fail(rt, jid, exc)
         if not isinstance(exc, MeshragError):
             log.exception("%s failed for job %s", what, job_id)
@@ -61,7 +101,9 @@ def _or_fail(
 @app.task(name=TASK_PLAN, bind=True)
 def plan(self: Any, job_id: str) -> dict[str, Any]:
     started = time.perf_counter()
-    ok, batches = _or_fail(job_id, "plan", lambda rt, jid: service.plan(rt, jid, started=started))
+    ok, batches = _or_fail(
+        self, job_id, "plan", lambda rt, jid: service.plan(rt, jid, started=started)
+    )
     if not ok:
         return {"job": job_id, "status": "failed"}
     if batches is None:
@@ -77,18 +119,23 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
     return {"job": job_id, "status": "planned", "batches": len(batches)}
 
 
-@app.task(name=TASK_GENERATE)
-def generate_parts(job_id: str, batch: int) -> dict[str, Any]:
-    """Never raises for a bad part; only an infrastructure error fails the chord."""
+@app.task(name=TASK_GENERATE, bind=True)
+def generate_parts(self: Any, job_id: str, batch: int) -> dict[str, Any]:
+    """Never raises for a bad part; a transient error retries the batch, any other
+    infrastructure error fails the chord (and so the job, by the error callback)."""
     started = time.perf_counter()
-    return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
+    try:
+        return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
+    except Exception as exc:
+        _retry_transient(self, exc)
+        raise
 
 
-@app.task(name=TASK_FINALIZE)
-def finalize(job_id: str) -> dict[str, Any]:
+@app.task(name=TASK_FINALIZE, bind=True)
+def finalize(self: Any, job_id: str) -> dict[str, Any]:
     started = time.perf_counter()
     ok, result = _or_fail(
-        job_id, "finalize", lambda rt, jid: service.finalize(rt, jid, started=started)
+        self, job_id, "finalize", lambda rt, jid: service.finalize(rt, jid, started=started)
     )
     if not ok:
         return {"job": job_id, "status": "failed"}

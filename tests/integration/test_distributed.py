@@ -290,3 +290,28 @@ def test_ten_concurrent_edit_jobs_of_one_base(dclient: Client, chair_ply: Path) 
     assert [v.number for v in history] == list(range(1, 13))  # unique and gapless
     assert all(v.parent == 1 for v in history if v.number >= 2)
     assert dclient.asset(aid).head == 2
+
+
+def test_health_sees_the_broker_and_a_worker_per_queue(dclient: Client) -> None:
+    from worker.ops import health, metrics_text
+
+    report = health(dclient.rt, timeout=5.0)
+    assert report["ok"], report
+    assert [c["name"] for c in report["checks"]] == ["database", "blobs", "broker", "workers"]
+    serving = report["checks"][3]["detail"]
+    assert all(serving[q] for q in ("front", "gpu", "finalize"))
+    text = metrics_text(dclient.rt)
+    assert "meshrag_broker_up 1" in text and 'meshrag_queue_depth{queue="gpu"}' in text
+
+
+def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
+    """Queued behind a long job on the one front worker, a job is canceled before it runs."""
+    prompt = dclient.upload_prompt(chair_ply)
+    first = dclient.submit(GenerateRequest(prompt=prompt, seed=11))
+    second = dclient.submit(GenerateRequest(prompt=prompt, seed=12))
+    st = dclient.cancel(second)
+    assert st.state in (JobState.canceled, JobState.running)
+    assert dclient.wait(second, timeout=180).state is JobState.canceled
+    assert dclient.wait(first, timeout=180).state is JobState.succeeded
+    with dclient.rt.db.session() as s:
+        assert s.query(AssetVersion).filter_by(job_id=second).count() == 0

@@ -5,11 +5,12 @@ or given as points):
 
 1. :func:`align_base` — the base mesh onto ``P_edited`` with the retrieval module: from the
    identity and from the box-to-box transform (non-uniform scale), each refined by
-   point-to-plane ICP, scored by the median distance of the base samples to the guidance;
-   the box start wins only when it halves the identity's score. The base is usually a
-   *part* of the edited object, so the box step alone can stretch it; the identity start is
-   right whenever the guidance is in the asset's frame (a point cloud, or views with
-   explicit cameras).
+   point-to-plane ICP unless it already lies within the explained threshold (a lifted
+   cloud is a little fat, and ICP would slide the base into the fat), each scored by the
+   median distance of the base samples to the guidance. The box start wins only when it
+   halves the identity's score: the base is usually a *part* of the edited object, so the
+   box step alone can stretch it, while the identity is right whenever the guidance is in
+   the asset's frame (a point cloud, or views with explicit cameras).
 2. :func:`explained` — guidance points within ``threshold`` (a fraction of the guidance's
    box diagonal; the request's ``explained``, default 0.02) of the aligned base's surface
    are what the base already explains.
@@ -70,11 +71,19 @@ def _one_sided(points: FloatArray, tree: object) -> float:
 
 
 def align_base(
-    base: PointCloud, guidance: PointCloud, *, max_distance: float = 0.05, icp: bool = True
+    base: PointCloud,
+    guidance: PointCloud,
+    *,
+    max_distance: float = 0.05,
+    icp: bool = True,
+    settled: float = 0.0,
 ) -> Alignment:
     """Align the base samples (m,3 with normals) onto the guidance cloud (n,3 with normals).
 
     ``max_distance``: ICP correspondence radius, a fraction of the guidance's box diagonal.
+    ``settled``: a start whose residual is already at most this (guidance units) is not
+    refined: against a lifted cloud (a visual hull is a little fat all round) ICP would
+    lower the residual by sliding the base into the fat, away from where it belongs.
     """
     from scipy.spatial import cKDTree
 
@@ -87,7 +96,7 @@ def align_base(
     for name, start in starts.items():
         pts = apply_transform(base.points, start)
         candidates = [(start, _one_sided(pts, tree))]
-        if icp:
+        if icp and candidates[0][1] > settled:
             nrm = transform_normals(base.normals, start)
             t, _, _ = icp_point_to_plane(
                 pts, nrm, guidance.points, guidance.normals, max(max_distance * diag, 1e-9)
@@ -169,7 +178,8 @@ def residual_of(
     """The paper's steps 1–3: align the base (its placed parts) to the guidance, mask what
     it explains, drop specks. The base's dense surface samples are 4 × ``samples``."""
     base = sample_parts(placed_parts, samples, seed)
-    alignment = align_base(base, guidance)
+    diag = float(np.linalg.norm(aabb(guidance.points)[1]))
+    alignment = align_base(base, guidance, settled=threshold * diag)
     aligned = [place(p, alignment.transform) for p in placed_parts]
     dense = sample_parts(aligned, 4 * samples, seed + 1).points
     mask = explained(guidance.points, dense, threshold)

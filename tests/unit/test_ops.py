@@ -1,0 +1,154 @@
+"""Cancellation, attempt limits, the reaper, transient retries, health and metrics."""
+
+from __future__ import annotations
+
+import dataclasses
+import uuid
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+from sqlalchemy import update
+
+from schemas import GenerateRequest, JobState
+from storage.models import AssetVersion, Job, Part, utcnow
+from worker import service
+from worker.client import Client
+from worker.config import Settings
+from worker.service import Runtime
+
+
+@pytest.fixture
+def rt(settings: Settings) -> Runtime:
+    return Runtime(settings)
+
+
+def _job(rt: Runtime, prompt_path: Path) -> uuid.UUID:
+    """A queued job that no executor runs (inserted, not dispatched)."""
+    client = Client(rt.settings)
+    client.rt = rt
+    prompt = client.upload_prompt(prompt_path)
+    job_id, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    return job_id
+
+
+def _state(rt: Runtime, job_id: uuid.UUID) -> Job:
+    with rt.db.session() as s:
+        job = s.get(Job, job_id)
+        assert job is not None
+        s.expunge(job)
+        return job
+
+
+def test_a_queued_job_is_canceled_at_once(rt: Runtime, chair_ply: Path) -> None:
+    job_id = _job(rt, chair_ply)
+    assert service.cancel(rt, job_id) == "canceled"
+    assert service.plan(rt, job_id) is None  # a worker that gets the message does nothing
+    job = _state(rt, job_id)
+    assert job.status == "canceled" and job.finished_at is not None
+
+
+def test_a_running_job_stops_at_its_next_batch_with_no_version(
+    rt: Runtime, chair_ply: Path
+) -> None:
+    job_id = _job(rt, chair_ply)
+    batches = service.plan(rt, job_id)
+    assert batches == [0]
+    assert service.cancel(rt, job_id) == "running"  # cooperative: noted, not yet stopped
+    assert service.generate_batch(rt, job_id, 0)["status"] == "canceled"
+    assert service.finalize(rt, job_id) is None
+    job = _state(rt, job_id)
+    assert job.status == "canceled"
+    with rt.db.session() as s:
+        assert s.query(AssetVersion).filter_by(job_id=job_id).count() == 0
+    # a finished job is left alone
+    assert service.cancel(rt, job_id) == "canceled"
+
+
+def test_a_job_whose_plan_keeps_being_redelivered_gives_up(rt: Runtime, chair_ply: Path) -> None:
+    rt = Runtime(dataclasses.replace(rt.settings, max_attempts=2))
+    job_id = _job(rt, chair_ply)
+    for _ in range(2):  # two deliveries that "lost their worker" after plan started
+        assert service.plan(rt, job_id) == [0]
+    with pytest.raises(Exception, match="gave up after 2 attempts"):
+        service.plan(rt, job_id)
+
+
+def test_a_part_that_keeps_killing_its_worker_is_given_up(rt: Runtime, chair_ply: Path) -> None:
+    rt = Runtime(dataclasses.replace(rt.settings, max_attempts=2))
+    job_id = _job(rt, chair_ply)
+    service.plan(rt, job_id)
+    with rt.db.session() as s:  # two earlier deliveries died mid-batch
+        s.execute(update(Part).where(Part.job_id == job_id).values(attempts=2))
+    out = service.generate_batch(rt, job_id, 0)
+    assert out["status"] == "failed"
+    assert "interrupted 2 times" in out["parts"][0]["error"]
+    with pytest.raises(Exception, match="parts failed to generate"):
+        service.finalize(rt, job_id)
+
+
+def test_the_reaper_requeues_then_fails_stale_jobs(rt: Runtime, chair_ply: Path) -> None:
+    job_id = _job(rt, chair_ply)
+    service.plan(rt, job_id)  # running, attempts 1
+    old = utcnow() - timedelta(hours=2)
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(updated_at=old))
+    requeued: list[uuid.UUID] = []
+    assert service.reap(rt, 3600, requeued.append) == [(job_id, "requeued")]
+    assert requeued == [job_id]
+    assert service.reap(rt, 3600, requeued.append) == []  # its clock restarted
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(updated_at=old, attempts=3))
+    assert service.reap(rt, 3600, requeued.append) == [(job_id, "failed")]
+    job = _state(rt, job_id)
+    assert job.status == "failed" and "no progress for more than 3600 s" in job.error["message"]  # type: ignore[index]
+
+
+def test_transient_errors_are_retried_with_backoff_and_others_are_not() -> None:
+    import sqlalchemy.exc
+
+    from worker.tasks import MAX_RETRIES, _retry_transient, backoff
+
+    class Retry(Exception):
+        pass
+
+    class FakeTask:
+        name = "meshrag.finalize"
+
+        def __init__(self, retries: int) -> None:
+            self.request = type("R", (), {"retries": retries})()
+            self.calls: list[float] = []
+
+        def retry(self, exc: BaseException, countdown: float, max_retries: int) -> Exception:
+            self.calls.append(countdown)
+            return Retry()
+
+    db_down = sqlalchemy.exc.OperationalError("select 1", {}, ConnectionRefusedError())
+    task = FakeTask(retries=3)
+    with pytest.raises(Retry):
+        _retry_transient(task, db_down)
+    assert task.calls == [backoff(3)] == [4.0]
+    _retry_transient(FakeTask(retries=3), ValueError("a bad prompt"))  # not retried
+    _retry_transient(FakeTask(retries=MAX_RETRIES), db_down)  # retries spent
+    assert [backoff(n) for n in (0, 1, 2, 10)] == [0.5, 1.0, 2.0, 30.0]
+
+
+def test_health_and_metrics_embedded(settings: Settings, chair_ply: Path) -> None:
+    from worker.ops import health, metrics_text
+
+    client = Client(settings)
+    st = client.wait(
+        client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply), segmenter="whole")),
+        60,
+    )
+    assert st.state is JobState.succeeded
+    report = health(client.rt)
+    assert report["ok"] and [c["name"] for c in report["checks"]] == ["database", "blobs"]
+    text = metrics_text(client.rt)
+    assert 'meshrag_jobs{state="succeeded"} 1' in text
+    assert 'meshrag_stage_seconds_count{stage="generate"} 1' in text
+    broken = Runtime(
+        dataclasses.replace(settings, database_url="postgresql+psycopg://nobody@127.0.0.1:1/none")
+    )
+    bad = health(broken)
+    assert not bad["ok"] and not bad["checks"][0]["ok"]
