@@ -369,10 +369,14 @@ def cancel_job(session: Session, job_id: uuid.UUID) -> bool:
 
 
 def stale_jobs(session: Session, older_than: Any) -> list[Job]:
-    """Running jobs whose row has not moved since ``older_than`` (a datetime)."""
+    """Queued or running jobs whose row has not moved since ``older_than`` (a datetime):
+    their message (or their chord) may have been lost with a worker or a broker."""
     return list(
         session.scalars(
-            select(Job).where(Job.status == JobState.running.value, Job.updated_at < older_than)
+            select(Job).where(
+                Job.status.in_([JobState.queued.value, JobState.running.value]),
+                Job.updated_at < older_than,
+            )
         ).all()
     )
 

@@ -719,21 +719,33 @@ def reap(
     from storage.models import utcnow
 
     limit = rt.settings.stale_after_s if stale_after_s is None else stale_after_s
-    cutoff = utcnow() - timedelta(seconds=limit)
+    now = utcnow()
+    cutoff = now - timedelta(seconds=limit)
+    # a job that never started is given as long as max_attempts requeues take
+    never_started = now - timedelta(seconds=limit * rt.settings.max_attempts)
     out: list[tuple[uuid.UUID, str]] = []
     with rt.db.session() as s:
-        stale = [(j.id, j.attempts, j.stage) for j in repo.stale_jobs(s, cutoff)]
-    for job_id, attempts, stage in stale:
-        if requeue is not None and attempts < rt.settings.max_attempts:
+        stale = [
+            (j.id, j.attempts, j.stage, j.status, j.created_at) for j in repo.stale_jobs(s, cutoff)
+        ]
+    for job_id, attempts, stage, status, created in stale:
+        queued = status == JobState.queued.value
+        if created.tzinfo is None:  # SQLite hands timestamps back naive (they are UTC)
+            from datetime import UTC
+
+            created = created.replace(tzinfo=UTC)
+        left = created > never_started if queued else attempts < rt.settings.max_attempts
+        if requeue is not None and left:
             with rt.db.session() as s:
                 repo.touch_job(s, job_id)
             requeue(job_id)
             out.append((job_id, "requeued"))
             continue
+        where = "before it started" if queued else f"in stage {stage}"
         info = ErrorInfo(
             code=ErrorCode.internal,
-            message=f"no progress for more than {limit:.0f} s in stage {stage} (its worker "
-            f"was lost); given up after {attempts} attempts",
+            message=f"no progress for more than {limit:.0f} s {where} (its worker or its "
+            f"message was lost); given up after {attempts} attempts",
             stage=stage,
         )
         with rt.db.session() as s:
