@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 
 from schemas.errors import Conflict, InvalidRequest
-from schemas.jobs import Stage
 from schemas.prompts import ImagePrompt, PointCloudPrompt
 from schemas.requests import EditRequest, PartOps
 from schemas.results import PartManifest, VersionManifest
@@ -91,37 +90,11 @@ def _guidance_cloud(
 ) -> tuple[PointCloud, dict[str, float], dict[str, Any] | None, list[BlobRef]]:
     """P_edited in the asset's frame (when the guidance fixes one): (cloud, seconds, lift
     record, blobs written)."""
-    from worker.pipeline.io import CloudLimits, read_prompt
-    from worker.pipeline.stages import prepare_cloud
+    from worker.service import load_prompt
 
     guidance = request.guidance
-    seconds: dict[str, float] = {}
-    if isinstance(guidance, PointCloudPrompt):
-        t0 = time.perf_counter()
-        limits = CloudLimits(
-            max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
-        )
-        cloud = read_prompt(
-            rt.blobs.get(guidance.blob),
-            guidance.format,
-            sample_points=guidance.sample_points,
-            seed=request.seed,
-            limits=limits,
-        )
-        cloud = prepare_cloud(cloud, guidance.sample_points, request.seed)
-        seconds[Stage.load] = time.perf_counter() - t0
-        return cloud, seconds, None, []
-    assert isinstance(guidance, ImagePrompt)
-    from worker.service import _lift, _progress
-
-    images = [rt.blobs.get(v.blob) for v in guidance.views]
-    _progress(rt, job_id, Stage.lift, 0.0, None)
-    t0 = time.perf_counter()
-    cloud, record, refs = _lift(
-        rt, guidance, request.lifter, request.lifter_config, request.seed, images
-    )
-    seconds[Stage.lift] = time.perf_counter() - t0
-    return cloud, seconds, record, refs
+    assert isinstance(guidance, PointCloudPrompt | ImagePrompt)
+    return load_prompt(rt, job_id, guidance, request.lifter, request.lifter_config, request.seed)
 
 
 def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UUID) -> EditPlan:

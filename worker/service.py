@@ -156,8 +156,14 @@ def plan(
         presegmented = edit.presegmented
         stage_seconds, lift_record, lift_refs = edit.stage_seconds, edit.lift_record, edit.blobs
     else:
-        cloud, stage_seconds, lift_record, lift_refs = _load_prompt(
-            rt, job_id, request, on_progress
+        cloud, stage_seconds, lift_record, lift_refs = load_prompt(
+            rt,
+            job_id,
+            request.prompt,
+            request.lifter,
+            request.lifter_config,
+            request.seed,
+            on_progress,
         )
 
     rows: list[dict[str, Any]] = []
@@ -202,16 +208,21 @@ def plan(
     return list(range(len(batches)))
 
 
-def _load_prompt(
-    rt: Runtime, job_id: uuid.UUID, request: GenerateRequest, on_progress: ProgressFn | None
+def load_prompt(
+    rt: Runtime,
+    job_id: uuid.UUID,
+    prompt: PointCloudPrompt | ImagePrompt | TextPrompt,
+    lifter: str | None,
+    lifter_config: dict[str, Any],
+    seed: int,
+    on_progress: ProgressFn | None = None,
 ) -> tuple[PointCloud, dict[str, float], dict[str, Any] | None, list[BlobRef]]:
-    """A generate job's prompt cloud: read, or lifted from images or text.
-    Returns (cloud, stage seconds, lift record, blobs written)."""
+    """A prompt's cloud: read, or lifted from images or text (a generate job's prompt, an
+    edit's guidance). Returns (cloud, stage seconds, lift record, blobs written)."""
     from worker.pipeline.io import CloudLimits, read_prompt
     from worker.pipeline.stages import prepare_cloud
 
     t0 = time.perf_counter()
-    prompt = request.prompt
     if isinstance(prompt, PointCloudPrompt):
         limits = CloudLimits(
             max_points=rt.settings.max_points, max_bytes=rt.settings.max_prompt_bytes
@@ -220,18 +231,16 @@ def _load_prompt(
             rt.blobs.get(prompt.blob),
             prompt.format,
             sample_points=prompt.sample_points,
-            seed=request.seed,
+            seed=seed,
             limits=limits,
         )
-        cloud = prepare_cloud(cloud, prompt.sample_points, request.seed)
+        cloud = prepare_cloud(cloud, prompt.sample_points, seed)
         return cloud, {Stage.load: time.perf_counter() - t0}, None, []
     images = [rt.blobs.get(v.blob) for v in prompt.views] if prompt.kind == "image" else None
     seconds: dict[str, float] = {Stage.load: time.perf_counter() - t0}
     _progress(rt, job_id, Stage.lift, 0.0, on_progress)
     t0 = time.perf_counter()
-    cloud, lift_record, lift_refs = _lift(
-        rt, prompt, request.lifter, request.lifter_config, request.seed, images
-    )
+    cloud, lift_record, lift_refs = _lift(rt, prompt, lifter, lifter_config, seed, images)
     seconds[Stage.lift] = time.perf_counter() - t0
     return cloud, seconds, lift_record, lift_refs
 

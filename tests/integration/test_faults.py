@@ -8,6 +8,7 @@ refuses new ones, exactly what a worker sees when the database goes away.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import shutil
 import socket
@@ -17,11 +18,12 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
 
-from schemas import GenerateRequest, JobState
+from schemas import GenerateRequest, JobState, PointCloudPrompt
 from storage import repo
 from storage.models import Part
 from tests.integration.conftest import REDIS
@@ -284,3 +286,213 @@ def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
     finally:
         cluster.stop_all()
         server.kill()
+
+
+def _bad_corpus(client: Client, tmp: Path, chair_ply: Path) -> list[tuple[str, Any, str]]:
+    """(name, a callable that submits it, what the refusal must say): files, images, text
+    and requests a web backend might send."""
+    import numpy as np
+
+    from schemas import EditRequest, PartOps
+    from schemas.blobs import BlobRef
+    from schemas.prompts import ImagePrompt, ImageViewRef
+    from tests.unit import badimages
+    from tests.unit.test_embedded import BAD_FILES
+
+    def upload(name: str, data: bytes) -> Any:
+        return lambda: client.upload_prompt(data, filename=name)
+
+    def image(name: str, data: bytes, view: str | None = "front") -> Any:
+        return lambda: client.upload_image(data, view=view, filename=name)
+
+    good = client.upload_prompt(chair_ply)
+    st = client.wait(client.submit(GenerateRequest(prompt=good, segmenter="whole")), 120)
+    assert st.state is JobState.succeeded and st.result is not None
+    asset = st.result.asset_id
+    view = client.upload_image(badimages.png(badimages.disc(64)), view="front", filename="ok.png")
+    many = np.random.default_rng(2).normal(size=(70_000, 3))
+    # a deployment whose limit is 50,000 points per prompt
+    limited = Client(dataclasses.replace(client.settings, max_points=50_000))
+    many_xyz = "\n".join(f"{x} {y} {z}" for x, y, z in many).encode()
+    corpus: list[tuple[str, Any, str]] = [(n, upload(n, d), m) for n, d, m in BAD_FILES]
+    corpus += [
+        ("directory", lambda: client.upload_prompt(tmp), "directory"),
+        ("missing file", lambda: client.upload_prompt(tmp / "nope.ply"), "does not exist"),
+        (
+            "too many points",
+            lambda: limited.upload_prompt(many_xyz, filename="many.xyz"),
+            "at most 50000 are accepted",
+        ),
+        (
+            "truncated png",
+            image("t.png", badimages.truncated_png(badimages.disc(128))),
+            "truncated",
+        ),
+        ("text as png", image("t.png", b"hello, a text file\n"), "not a PNG, JPEG or WebP"),
+        ("30000x30000 png", image("h.png", badimages.huge_png_header()), "30000x30000"),
+        ("empty image", image("e.png", b""), "empty"),
+        (
+            "unknown view",
+            image("v.png", badimages.png(badimages.disc(32)), "sideways"),
+            "unknown view",
+        ),
+        ("zero views", lambda: client.image_prompt([]), "got 0"),
+        ("nine views", lambda: client.image_prompt([view] * 9), "got 9"),
+        ("empty text", lambda: client.text_prompt("  "), "must not be empty"),
+        ("10000-char text", lambda: client.text_prompt("a" * 10_000), "at most 1000"),
+        (
+            "text no template matches",
+            lambda: client.submit(GenerateRequest(prompt=client.text_prompt("zzqq xxvv"))),
+            "no template",
+        ),
+        (
+            "unknown segmenter",
+            lambda: client.submit(GenerateRequest(prompt=good, segmenter="nope")),
+            "unknown segmenter",
+        ),
+        (
+            "unknown generator",
+            lambda: client.submit(GenerateRequest(prompt=good, generator="nope")),
+            "unknown generator",
+        ),
+        (
+            "unknown lifter",
+            lambda: client.submit(
+                GenerateRequest(prompt=client.text_prompt("a chair"), lifter="nope")
+            ),
+            "unknown lifter",
+        ),
+        (
+            "lifter that cannot lift text",
+            lambda: client.submit(
+                GenerateRequest(prompt=client.text_prompt("a chair"), lifter="visual_hull")
+            ),
+            "not text",
+        ),
+        (
+            "bad generator config",
+            lambda: client.submit(
+                GenerateRequest(prompt=good, generator_config={"face_budget": -1})
+            ),
+            "face_budget",
+        ),
+        (
+            "bad segmenter config",
+            lambda: client.submit(GenerateRequest(prompt=good, segmenter_config={"max_parts": 0})),
+            "max_parts",
+        ),
+        (
+            "blob never uploaded",
+            lambda: client.submit(
+                GenerateRequest(
+                    prompt=PointCloudPrompt(blob=BlobRef(key="b" * 64, size=5), format="ply")
+                )
+            ),
+            "not stored",
+        ),
+        (
+            "image blob never uploaded",
+            lambda: client.submit(
+                GenerateRequest(
+                    prompt=ImagePrompt(
+                        views=[ImageViewRef(blob=BlobRef(key="c" * 64, size=5), view="top")]
+                    )
+                )
+            ),
+            "not stored",
+        ),
+        (
+            "unknown asset",
+            lambda: client.submit(GenerateRequest(prompt=good, asset_id=uuid.uuid4())),
+            "does not exist",
+        ),
+        (
+            "edit of an unknown part",
+            lambda: client.submit(EditRequest(asset_id=asset, guidance=PartOps(remove=["nope"]))),
+            "not in version",
+        ),
+        (
+            "edit of a missing version",
+            lambda: client.submit(
+                EditRequest(asset_id=asset, base_version=7, guidance=PartOps(remove=["0"]))
+            ),
+            "no version 7",
+        ),
+        (
+            "edit removing every part",
+            lambda: client.submit(EditRequest(asset_id=asset, guidance=PartOps(remove=["0"]))),
+            "removes every part",
+        ),
+        (
+            "request JSON with a bad seed",
+            lambda: GenerateRequest.model_validate(
+                {"prompt": good.model_dump(mode="json"), "seed": -1}
+            ),
+            "greater than or equal to 0",
+        ),
+        (
+            "request JSON with an unknown field",
+            lambda: GenerateRequest.model_validate(
+                {"prompt": good.model_dump(mode="json"), "colour": "red"}
+            ),
+            "Extra inputs",
+        ),
+    ]
+    return corpus
+
+
+def test_a_corpus_of_bad_inputs_is_refused_and_the_workers_keep_working(
+    cluster: Cluster, dclient: Client, tmp_path: Path, chair_ply: Path
+) -> None:
+    corpus = _bad_corpus(dclient, tmp_path, chair_ply)
+    assert len(corpus) >= 30
+    jobs_before = _job_count(dclient)
+    for name, submit, message in corpus:
+        with pytest.raises(Exception) as info:
+            submit()
+            pytest.fail(f"{name}: accepted")
+        text = str(getattr(info.value, "message", "") or info.value)
+        assert message.lower() in text.lower(), f"{name}: {text}"
+    assert _job_count(dclient) == jobs_before  # nothing was created for any of them
+    # bad bytes behind the client's back reach the workers and fail there, cleanly
+    import numpy as np
+
+    from schemas.blobs import BlobRef
+
+    pts = np.random.default_rng(0).normal(size=(300, 3))
+    pts[3, 1] = np.nan
+    ref = dclient.rt.blobs.put(b"".join(f"{x} {y} {z}\n".encode() for x, y, z in pts))
+    bad = dclient.submit(
+        GenerateRequest(prompt=PointCloudPrompt(blob=ref, format="xyz")), validate=False
+    )
+    junk = dclient.rt.blobs.put(b"\x89PNG\r\n\x1a\n" + b"\x01" * 50)
+    bad_image = dclient.submit(
+        GenerateRequest(
+            prompt={
+                "kind": "image",
+                "views": [
+                    {"blob": BlobRef(key=junk.key, size=junk.size).model_dump(), "view": "front"}
+                ],
+            }  # type: ignore[arg-type]
+        ),
+        validate=False,
+    )
+    for job in (bad, bad_image):
+        st = dclient.wait(job, timeout=120)
+        assert st.state is JobState.failed and st.error is not None and st.error.message
+    # the workers are all still up and take the next job
+    assert all(p.poll() is None for p in cluster.procs.values())
+    ok = dclient.wait(dclient.submit(GenerateRequest(prompt=dclient.upload_prompt(chair_ply))), 180)
+    assert ok.state is JobState.succeeded, ok.error
+
+
+def _job_count(client: Client) -> int:
+    from storage.models import Job
+
+    with client.rt.db.session() as s:
+        return s.query(Job).count()
+
+
+@pytest.fixture(scope="module")
+def dclient(cluster: Cluster) -> Client:
+    return Client(Settings.from_env(cluster.env))
