@@ -76,6 +76,9 @@ services:
     environment:
       <<: *meshrag-env
       CUDA_VISIBLE_DEVICES: "0"
+      # built once per worker process, in the child, before the first task
+      MESHRAG_PRELOAD: "generator:meshanything_v2"
+      MESHRAG_LOG_FORMAT: json
     deploy:
       resources:
         reservations:

@@ -425,6 +425,19 @@ def cmd_worker(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.gpus:
+        from worker.gpus import parse_gpus, run_gpu_workers
+
+        try:
+            gpus = parse_gpus(args.gpus)
+        except ValueError as exc:
+            print(f"meshrag: {exc}", file=sys.stderr)
+            return 2
+        child = [sys.executable, "-m", "worker.cli", "worker", "--queues", ",".join(queues)]
+        child += ["--pool", args.pool, "--loglevel", args.loglevel]
+        if args.events:
+            child.append("--events")
+        return run_gpu_workers(gpus, child)
     argv = [
         "worker",
         "-Q",
@@ -823,6 +836,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--loglevel", default="info")
     p.add_argument("--hostname")
     p.add_argument("--events", action="store_true", help="send task events (for Flower)")
+    p.add_argument(
+        "--gpus",
+        help="one child worker per device (0,1 or auto), pinned by CUDA_VISIBLE_DEVICES",
+    )
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("eval", help="score the method (and the generator alone) on meshes")

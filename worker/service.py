@@ -252,7 +252,7 @@ def _segment(
     segmenter's (shifted past them) on the points labelled −1 (an edit's added region)."""
     from worker.pipeline.segment import SEGMENTERS
 
-    segmenter = SEGMENTERS.get(request.segmenter).build(request.segmenter_config)
+    segmenter = SEGMENTERS.cached(request.segmenter, request.segmenter_config)
     if presegmented is None:
         return np.asarray(segmenter.segment(cloud, request.seed), dtype=np.int64)
     labels = np.asarray(presegmented, dtype=np.int64).copy()
@@ -398,7 +398,7 @@ def generate_batch(
             ],
         }
     clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
-    generator = GENERATORS.get(gen_name).build(gen_config)
+    generator = GENERATORS.cached(gen_name, gen_config)
     batch_error = ""
     t0 = time.perf_counter()
     try:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from celery import chord
-from celery.signals import worker_process_init
+from celery.signals import after_setup_logger, worker_process_init
 
 from schemas.errors import ErrorCode, ErrorInfo, MeshragError
 from worker import service
@@ -71,10 +71,58 @@ def runtime() -> Runtime:
     return _runtime
 
 
+@after_setup_logger.connect
+def _job_logs(**_: Any) -> None:
+    from worker.logs import configure
+
+    configure()
+
+
 @worker_process_init.connect
 def _fresh_runtime_after_fork(**_: Any) -> None:
     global _runtime
     _runtime = None
+    preload()
+
+
+def preload(spec: str | None = None) -> list[str]:
+    """Build the plugins named in ``MESHRAG_PRELOAD`` (``kind:name`` items, comma-separated,
+    kind one of segmenter, generator, lifter) in this worker process, once, before the first
+    task: a GPU worker loads its model here, in the child, after the fork. A plugin that
+    cannot be built is logged (its tasks then fail with the same message) and skipped."""
+    import os
+
+    from worker.pipeline.generate import GENERATORS
+    from worker.pipeline.lift import LIFTERS
+    from worker.pipeline.segment import SEGMENTERS
+
+    registries: dict[str, Any] = {
+        "segmenter": SEGMENTERS,
+        "generator": GENERATORS,
+        "lifter": LIFTERS,
+    }
+    built = []
+    for item in (spec if spec is not None else os.environ.get("MESHRAG_PRELOAD", "")).split(","):
+        if not item.strip():
+            continue
+        kind, _, name = item.strip().partition(":")
+        registry = registries.get(kind)
+        if registry is None or not name:
+            log.error(
+                "MESHRAG_PRELOAD item %r: expected kind:name, kind one of %s",
+                item,
+                list(registries),
+            )
+            continue
+        t0 = time.perf_counter()
+        try:
+            registry.cached(name)
+        except Exception as exc:
+            log.error("could not preload %s %s: %s", kind, name, exc)
+            continue
+        log.info("preloaded %s %s in %.1f s", kind, name, time.perf_counter() - t0)
+        built.append(f"{kind}:{name}")
+    return built
 
 
 def _or_fail(
@@ -86,13 +134,17 @@ def _or_fail(
 
     Bad input (a MeshragError) is the job's failure, not the worker's: no traceback logged.
     """
+    from worker.logs import job_context
+
     jid = uuid.UUID(job_id)
     rt = runtime()
     try:
-        return True, call(rt, jid)
+        with job_context(job_id):
+            return True, call(rt, jid)
     except Exception as exc:
         _retry_transient(task, exc)
-        service.fail(rt, jid, exc)
+        with job_context(job_id):
+            service.fail(rt, jid, exc)
         if not isinstance(exc, MeshragError):
             log.exception("%s failed for job %s", what, job_id)
         return False, None
@@ -123,9 +175,12 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
 def generate_parts(self: Any, job_id: str, batch: int) -> dict[str, Any]:
     """Never raises for a bad part; a transient error retries the batch, any other
     infrastructure error fails the chord (and so the job, by the error callback)."""
+    from worker.logs import job_context
+
     started = time.perf_counter()
     try:
-        return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
+        with job_context(job_id):
+            return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
     except Exception as exc:
         _retry_transient(self, exc)
         raise

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -94,11 +95,16 @@ class PluginSpec(Generic[PluginT]):
 class Registry(Generic[PluginT]):
     """Name -> spec, filled explicitly at start-up; entry points are read on first lookup."""
 
+    #: built plugins kept per process (a GPU plugin holds its loaded model)
+    MAX_BUILT = 4
+
     def __init__(self, kind: str, group: str) -> None:
         self.kind = kind
         self.group = group
         self._specs: dict[str, PluginSpec[PluginT]] = {}
         self._entry_points_loaded = False
+        self._built: dict[tuple[str, str], PluginT] = {}
+        self._lock = threading.Lock()
 
     def register(self, spec: PluginSpec[PluginT]) -> PluginSpec[PluginT]:
         if spec.name in self._specs:
@@ -127,6 +133,24 @@ class Registry(Generic[PluginT]):
         except KeyError:
             known = ", ".join(sorted(self._specs)) or "none"
             raise UnknownPlugin(f"unknown {self.kind} {name!r}; known: {known}") from None
+
+    def cached(self, name: str, raw: dict[str, Any] | BaseModel | None = None) -> PluginT:
+        """The plugin built once per process for this name and config, then reused.
+
+        Building a GPU plugin loads its weights; a worker must do that once, not per batch.
+        The last ``MAX_BUILT`` distinct (name, config) pairs are kept.
+        """
+        spec = self.get(name)
+        config = spec.parse_config(raw)
+        key = (name, config.model_dump_json())
+        with self._lock:
+            plugin = self._built.get(key)
+            if plugin is None:
+                plugin = spec.build(config)
+                while len(self._built) >= self.MAX_BUILT:
+                    self._built.pop(next(iter(self._built)))
+                self._built[key] = plugin
+            return plugin
 
     def names(self) -> list[str]:
         self._load_entry_points()

@@ -64,7 +64,11 @@ def lift(
     limits: ImageLimits | None = None,
 ) -> LiftResult:
     """Lift an image or text prompt with the named lifter (the kind's default if None)."""
+    from worker.pipeline.lift import LIFTERS
+
     if isinstance(prompt, TextPrompt):
-        return lifter_for("text", lifter).build(config).lift_text(prompt.text, seed)
+        name = lifter_for("text", lifter).name
+        return LIFTERS.cached(name, config).lift_text(prompt.text, seed)
     views = decode_views(prompt, images or [], limits)
-    return lifter_for("image", lifter).build(config).lift_images(views, seed)
+    name = lifter_for("image", lifter).name
+    return LIFTERS.cached(name, config).lift_images(views, seed)

@@ -1,0 +1,81 @@
+"""Logs that carry the job id: every ``meshrag.*`` record logged while a task works on a job
+has ``job`` set, so one job's lines can be found across workers.
+
+``MESHRAG_LOG_FORMAT=json`` writes one JSON object a line (``ts``, ``level``, ``logger``,
+``job``, ``msg``, and ``exc`` when there is a traceback), for log collectors; the default is
+text with ``[job …]`` after the level.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+
+current_job: ContextVar[str | None] = ContextVar("meshrag_job", default=None)
+
+
+@contextmanager
+def job_context(job_id: str) -> Iterator[None]:
+    """Within this block, ``meshrag.*`` log records name ``job_id``."""
+    token = current_job.set(job_id)
+    try:
+        yield
+    finally:
+        current_job.reset(token)
+
+
+class JobFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.job = current_job.get()
+        return True
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out = {
+            "ts": self.formatTime(record, "%Y-%m-%dT%H:%M:%S") + f".{int(record.msecs):03d}Z",
+            "level": record.levelname,
+            "logger": record.name,
+            "job": getattr(record, "job", None),
+            "msg": record.getMessage(),
+        }
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+class TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        job = getattr(record, "job", None)
+        record.jobtag = f" [job {job}]" if job else ""
+        return super().format(record)
+
+
+def configure(fmt: str | None = None, stream: object = None) -> logging.Handler:
+    """Attach one handler to the ``meshrag`` logger (idempotent: an earlier one is replaced)."""
+    import time
+
+    fmt = (fmt or os.environ.get("MESHRAG_LOG_FORMAT") or "text").lower()
+    if fmt not in ("json", "text"):
+        raise ValueError(f"MESHRAG_LOG_FORMAT must be json or text, got {fmt!r}")
+    handler = logging.StreamHandler(stream or sys.stderr)  # type: ignore[arg-type]
+    handler.addFilter(JobFilter())
+    if fmt == "json":
+        formatter: logging.Formatter = JsonFormatter()
+        formatter.converter = time.gmtime
+    else:
+        formatter = TextFormatter("%(asctime)s %(levelname)s%(jobtag)s %(name)s: %(message)s")
+    handler.setFormatter(formatter)
+    logger = logging.getLogger("meshrag")
+    for old in [h for h in logger.handlers if getattr(h, "_meshrag", False)]:
+        logger.removeHandler(old)
+    handler._meshrag = True  # type: ignore[attr-defined]
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    return handler
