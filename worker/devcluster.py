@@ -27,14 +27,21 @@ class Cluster:
         path = self.logs / f"{name}.log"
         return path.read_text(errors="replace") if path.exists() else ""
 
-    def start(self, name: str, queues: str, app: str | None = None, concurrency: int = 1) -> None:
+    def start(
+        self,
+        name: str,
+        queues: str,
+        app: str | None = None,
+        concurrency: int = 1,
+        pool: str = "prefork",
+    ) -> None:
         """Start a worker for ``queues``; ``app`` is a Celery app path (default: meshrag's)."""
         host = f"{name}-{uuid.uuid4().hex[:6]}@%h"
         common = [
             "--concurrency",
             str(concurrency),
             "--pool",
-            "prefork",
+            pool,
             "--hostname",
             host,
             "--loglevel",

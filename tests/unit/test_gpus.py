@@ -85,3 +85,22 @@ def test_preload_builds_named_plugins_once_and_reports_bad_ones(
     assert preload("generator:nope,oops") == []
     assert "could not preload generator nope" in caplog.text
     assert "expected kind:name" in caplog.text
+
+
+def test_the_standin_generator_sleeps_once_per_call_and_returns_boxes() -> None:
+    import numpy as np
+
+    from worker.pipeline.generate import GENERATORS
+    from worker.pipeline.types import PointCloud
+
+    gen = GENERATORS.get("standin").build({"seconds_per_call": 0.2})
+    parts = [
+        PointCloud(np.random.default_rng(i).normal(size=(50, 3)) * [1, 2, 3]) for i in range(3)
+    ]
+    t0 = time.perf_counter()
+    out = gen.generate(parts, 0)
+    took = time.perf_counter() - t0
+    assert 0.2 <= took < 0.6  # one sleep for the batch, not one per part
+    assert [o.mesh.n_faces for o in out if o.mesh] == [12, 12, 12]
+    ext = np.ptp(out[0].mesh.vertices, axis=0)  # type: ignore[union-attr]
+    assert ext.max() == 1.0 and ext[2] > ext[0]

@@ -98,6 +98,14 @@ class AutoConfig(_FaceBudget):
     )
 
 
+class StandinConfig(BaseModel):
+    """The benchmark stand-in for a GPU generator (see ``standin.py``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seconds_per_call: float = Field(default=0.5, gt=0.0, le=600.0)
+
+
 GENERATORS: Registry[Generator] = Registry("generator", "meshrag.generators")
 
 GENERATORS.register(
@@ -141,7 +149,17 @@ GENERATORS.register(
             device="cpu", normals=True, normalization="aabb_center_max_abs_unit", batch_size=64
         ),
         target="worker.pipeline.generate.surface:AutoGenerator",
-        summary="hull for nearly convex parts, surface for the others",
+        summary="hull for nearly convex parts, wrap (or surface) for the others",
+    )
+)
+GENERATORS.register(
+    PluginSpec(
+        name="standin",
+        config=StandinConfig,
+        needs=PluginNeeds(device="cpu", normalization="aabb_center_max_abs_unit", batch_size=64),
+        target="worker.pipeline.generate.standin:StandinGenerator",
+        summary="benchmarks only: a fixed-duration stand-in for a GPU generator (sleeps, "
+        "then a box per part)",
     )
 )
 
