@@ -24,7 +24,9 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -35,14 +37,14 @@ PG_ADMIN = os.environ.get(
 REDIS = os.environ.get("MESHRAG_TEST_REDIS", "redis://127.0.0.1:6379") + "/11"
 
 
-def run_jobs(client: object, requests: list[object], timeout: float = 600.0) -> float:
+def run_jobs(client: Any, requests: Sequence[Any], timeout: float = 600.0) -> float:
     """Submit every request at once; seconds until the last one finished (all must succeed)."""
     from schemas import JobState
 
     t0 = time.monotonic()
-    jobs = [client.submit(r) for r in requests]  # type: ignore[attr-defined]
+    jobs = [client.submit(r) for r in requests]
     for job in jobs:
-        st = client.wait(job, timeout=timeout, poll=0.05)  # type: ignore[attr-defined]
+        st = client.wait(job, timeout=timeout, poll=0.05)
         if st.state is not JobState.succeeded:
             raise SystemExit(f"job failed: {st.error}")
     return time.monotonic() - t0
@@ -93,6 +95,7 @@ def main() -> int:
     full_prompt, small_prompt = client.upload_prompt(full), client.upload_prompt(small)
     rows_a: list[tuple[int, int, float]] = []
     rows_b: list[tuple[int, int, float]] = []
+    cluster: Cluster | None = None
     try:
         for w in [int(x) for x in args.workers.split(",") if x]:
             cluster = Cluster(env=env, logs=tmp / f"logs-a{w}")
@@ -135,6 +138,8 @@ def main() -> int:
             cluster.stop_all()
             r.flushdb()
     finally:
+        if cluster is not None:  # a failed run must not leave workers on this broker
+            cluster.stop_all()
         with admin.connect() as c:
             c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)'))
         r.flushdb()
