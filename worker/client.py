@@ -75,13 +75,7 @@ class Client:
         """Validate a point-cloud or mesh file and store it; returns the prompt to submit."""
         from worker.pipeline.io import detect_format
 
-        if isinstance(source, bytes):
-            if filename is None:
-                raise InvalidPrompt("a prompt given as bytes needs a filename (for its format)")
-            data, name = source, filename
-        else:
-            data = self._read_upload(Path(source), "a point-cloud or mesh file")
-            name = filename or Path(source).name
+        data, name = self._source(source, filename, "a point-cloud or mesh file", None)
         fmt = detect_format(name)
         prompt = PointCloudPrompt(
             blob=BlobRef(key="0" * 64, size=len(data)),
@@ -109,10 +103,7 @@ class Client:
         """
         if view is not None and view not in VIEW_LABELS:
             raise InvalidPrompt(f"unknown view {view!r}; known views: {', '.join(VIEW_LABELS)}")
-        if isinstance(source, bytes):
-            data, name = source, filename or "image"
-        else:
-            data, name = self._read_upload(Path(source), "an image"), filename or Path(source).name
+        data, name = self._source(source, filename, "an image", "image")
         self._check_image(data, name)
         ref = put_blob(self.rt, data, "application/octet-stream")
         self._validated.add((ref.key, "image"))
@@ -162,11 +153,7 @@ class Client:
         elif isinstance(guidance, PointCloudPrompt):
             self._validate_cloud_prompt(guidance, request.seed)
         else:
-            self._validate_lift(
-                GenerateRequest(
-                    prompt=guidance, lifter=request.lifter, lifter_config=request.lifter_config
-                )
-            )
+            self._validate_lift(guidance, request.lifter, request.lifter_config)
         return check_edit(self.rt, request)
 
     def _validate_cloud_prompt(self, prompt: PointCloudPrompt, seed: int) -> None:
@@ -180,15 +167,15 @@ class Client:
             ) from exc
         self._validate_prompt_bytes(data, prompt, seed)
 
-    def _validate_lift(self, request: GenerateRequest) -> None:
+    def _validate_lift(
+        self, prompt: ImagePrompt | TextPrompt, lifter: str | None, lifter_config: dict[str, Any]
+    ) -> None:
         """Image/text prompts: the lifter exists, takes this kind, its config parses; the
         images are stored and decode; a text the template library cannot match is refused."""
         from worker.pipeline.lift import lifter_for
 
-        prompt = request.prompt
-        assert isinstance(prompt, ImagePrompt | TextPrompt)
-        spec = lifter_for(prompt.kind, request.lifter)
-        spec.parse_config(request.lifter_config)
+        spec = lifter_for(prompt.kind, lifter)
+        spec.parse_config(lifter_config)
         if isinstance(prompt, ImagePrompt):
             for n, view in enumerate(prompt.views):
                 if (view.blob.key, "image") in self._validated:
@@ -210,6 +197,18 @@ class Client:
                     f"no template of the text library matches {prompt.text[:60]!r}; "
                     "name an object (chair, table, mug, car, lamp, ...)"
                 )
+
+    def _source(
+        self, source: str | Path | bytes, filename: str | None, what: str, unnamed: str | None
+    ) -> tuple[bytes, str]:
+        """(bytes, name) of an upload given as bytes or as a path. Bytes need ``filename``
+        unless ``unnamed`` names them; a path is read by :meth:`_read_upload`."""
+        if isinstance(source, bytes):
+            name = filename or unnamed
+            if name is None:
+                raise InvalidPrompt(f"{what} given as bytes needs a filename (for its format)")
+            return source, name
+        return self._read_upload(Path(source), what), filename or Path(source).name
 
     def _read_upload(self, path: Path, what: str) -> bytes:
         """A prompt file's bytes, or InvalidPrompt naming why not (missing, folder, too big)."""
@@ -256,7 +255,7 @@ class Client:
             registry.get(name).parse_config(config)
         prompt = request.prompt
         if not isinstance(prompt, PointCloudPrompt):
-            self._validate_lift(request)
+            self._validate_lift(prompt, request.lifter, request.lifter_config)
         else:
             self._validate_cloud_prompt(prompt, request.seed)
         if request.asset_id is not None:
@@ -270,15 +269,21 @@ class Client:
         parts it names) and its base resolved to a version now: "head" means the head at
         submit. The same idempotency key returns the same job without dispatching it again.
         """
-        if validate:
+        base_id: uuid.UUID | None = None
+        if isinstance(request, EditRequest):
+            from worker.edits import check_edit
+
+            # the checks resolve the base once; without them, resolve it all the same
+            base_id = self._validate_edit(request) if validate else check_edit(self.rt, request)
+        elif validate:
             self.validate(request)
         try:
-            job_id, created = self._insert_job(request)
+            job_id, created = self._insert_job(request, base_id)
         except IntegrityError:
             if request.idempotency_key is None:
                 raise
             # a concurrent submit with the same key won the insert: that job is this one
-            job_id, created = self._insert_job(request)
+            job_id, created = self._insert_job(request, base_id)
         if created:
             try:
                 self._dispatch(job_id, request.priority)
@@ -296,11 +301,12 @@ class Client:
                 raise
         return job_id
 
-    def _insert_job(self, request: GenerateRequest | EditRequest) -> tuple[uuid.UUID, bool]:
+    def _insert_job(
+        self, request: GenerateRequest | EditRequest, base_id: uuid.UUID | None = None
+    ) -> tuple[uuid.UUID, bool]:
+        """Insert the job row (an edit's with its resolved ``base_id``); (id, created)."""
         if isinstance(request, EditRequest):
-            from worker.edits import check_edit
-
-            base_id = check_edit(self.rt, request)
+            assert base_id is not None, "an edit's base is resolved before its job is inserted"
             with self.rt.db.session() as s:
                 job, created = repo.create_job(
                     s,
@@ -441,13 +447,7 @@ class Client:
         """
         from worker import history
 
-        if isinstance(source, bytes):
-            if filename is None:
-                raise InvalidPrompt("a mesh given as bytes needs a filename (for its format)")
-            data, fname = source, filename
-        else:
-            data = self._read_upload(Path(source), "a mesh file")
-            fname = filename or Path(source).name
+        data, fname = self._source(source, filename, "a mesh file", None)
         return history.import_mesh(self.rt, data, fname, name)
 
     def diff(self, asset_id: uuid.UUID | str, a: int, b: int) -> VersionDiff:
