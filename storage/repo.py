@@ -353,19 +353,20 @@ def request_cancel(session: Session, job_id: uuid.UUID) -> str:
     return job.status
 
 
-def cancel_job(session: Session, job_id: uuid.UUID) -> bool:
-    """Mark the job canceled unless it already finished. Returns whether it changed."""
+def _end_job(session: Session, job_id: uuid.UUID, state: JobState, **values: Any) -> bool:
+    """Move the job to a finished ``state`` unless it already finished; whether it moved."""
+    now = utcnow()
     res = session.execute(
         update(Job)
         .where(Job.id == job_id, Job.status.not_in(FINISHED))
-        .values(
-            status=JobState.canceled.value,
-            stage=None,
-            finished_at=utcnow(),
-            updated_at=utcnow(),
-        )
+        .values(status=state.value, finished_at=now, updated_at=now, **values)
     )
     return bool(res.rowcount)  # type: ignore[attr-defined]
+
+
+def cancel_job(session: Session, job_id: uuid.UUID) -> bool:
+    """Mark the job canceled unless it already finished. Returns whether it changed."""
+    return _end_job(session, job_id, JobState.canceled, stage=None)
 
 
 def stale_jobs(session: Session, older_than: Any) -> list[Job]:
@@ -384,16 +385,13 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
 def count_part_attempt(
     session: Session, job_id: uuid.UUID, indices: Sequence[int]
 ) -> dict[int, int]:
-    """One more delivery of these parts' generation; returns index -> attempts now."""
-    session.execute(
+    """One more delivery of these parts' generation; returns index -> attempts now
+    (one UPDATE … RETURNING: this runs on every generation batch)."""
+    rows = session.execute(
         update(Part)
         .where(Part.job_id == job_id, Part.index.in_(list(indices)))
         .values(attempts=Part.attempts + 1)
-    )
-    rows = session.execute(
-        select(Part.index, Part.attempts).where(
-            Part.job_id == job_id, Part.index.in_(list(indices))
-        )
+        .returning(Part.index, Part.attempts)
     ).all()
     return {int(index): int(attempts) for index, attempts in rows}
 
@@ -405,17 +403,7 @@ def touch_job(session: Session, job_id: uuid.UUID) -> None:
 
 def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:
     """Mark the job failed unless it already finished. Returns whether it changed."""
-    res = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status.not_in(FINISHED))
-        .values(
-            status=JobState.failed.value,
-            error=error.model_dump(mode="json"),
-            finished_at=utcnow(),
-            updated_at=utcnow(),
-        )
-    )
-    return bool(res.rowcount)  # type: ignore[attr-defined]
+    return _end_job(session, job_id, JobState.failed, error=error.model_dump(mode="json"))
 
 
 # -- parts --------------------------------------------------------------------------------
