@@ -7,6 +7,7 @@ import dataclasses
 import json
 import sys
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -133,34 +134,49 @@ def _summary(st: JobStatus, out: Path | None) -> dict[str, Any]:
     }
 
 
-def cmd_generate(args: argparse.Namespace) -> int:
-    # generate always runs in-process (embedded), against the configured database and blobs
+def _run_here(
+    args: argparse.Namespace,
+    make_request: Callable[[argparse.Namespace, Any], Any],
+    noun: str,
+    line: Callable[[dict[str, Any]], str],
+    extra: Callable[[Any, JobStatus], dict[str, Any]] | None = None,
+) -> int:
+    """Submit a job in-process (embedded, against the configured database and blobs),
+    follow it, export ``--out``, and print the summary (``--json``: one line)."""
     settings = dataclasses.replace(Settings.from_env(), broker_url=None, result_backend=None)
     client = _client(settings)
-    request = _request(args, client)
-    job_id = client.submit(request)
+    job_id = client.submit(make_request(args, client))
     st = _follow(client, job_id, show=not args.quiet)
-    if st.state is not JobState.succeeded:
+    if st.state is not JobState.succeeded or st.result is None:
         msg = st.error.message if st.error else st.state.value
-        print(f"meshrag: job {job_id} {st.state.value}: {msg}", file=sys.stderr)
+        print(f"meshrag: {noun} {job_id} {st.state.value}: {msg}", file=sys.stderr)
         if args.json:
             print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
         return 1
-    assert st.result is not None
     out = Path(args.out) if args.out else None
     if out is not None:
         client.export(st.result.asset_id, out, version=st.result.version)
     summary = _summary(st, out)
+    if extra is not None:
+        summary.update(extra(client, st))
     if args.json:
         print(json.dumps(summary))
     else:
-        print(
-            f"asset {summary['asset']} version {summary['version']}: {summary['parts']} parts, "
-            f"{summary['faces']} faces"
-        )
+        print(line(summary))
         if out:
             print(f"wrote {out.resolve()}")
     return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    return _run_here(
+        args,
+        _request,
+        "job",
+        lambda s: (
+            f"asset {s['asset']} version {s['version']}: {s['parts']} parts, {s['faces']} faces"
+        ),
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -223,34 +239,21 @@ def _edit_request(args: argparse.Namespace, client: Any) -> Any:
 
 
 def cmd_edit(args: argparse.Namespace) -> int:
-    # like generate, an edit runs in-process against the configured database and blobs
-    settings = dataclasses.replace(Settings.from_env(), broker_url=None, result_backend=None)
-    client = _client(settings)
-    job_id = client.submit(_edit_request(args, client))
-    st = _follow(client, job_id, show=not args.quiet)
-    if st.state is not JobState.succeeded or st.result is None:
-        msg = st.error.message if st.error else st.state.value
-        print(f"meshrag: edit {job_id} {st.state.value}: {msg}", file=sys.stderr)
-        if args.json:
-            print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
-        return 1
-    out = Path(args.out) if args.out else None
-    if out is not None:
-        client.export(st.result.asset_id, out, version=st.result.version)
-    summary = _summary(st, out)
-    edit = client.manifest(st.result.asset_id, st.result.version).edit or {}
-    summary.update(kept=len(edit.get("kept", [])), new_parts=edit.get("new_parts", 0))
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(
-            f"asset {summary['asset']} version {summary['version']} (parent "
-            f"{summary['parent']}): {summary['kept']} parts kept, {summary['new_parts']} new, "
-            f"{summary['faces']} faces"
-        )
-        if out:
-            print(f"wrote {out.resolve()}")
-    return 0
+    def kept_and_new(client: Any, st: JobStatus) -> dict[str, Any]:
+        assert st.result is not None
+        edit = client.manifest(st.result.asset_id, st.result.version).edit or {}
+        return {"kept": len(edit.get("kept", [])), "new_parts": edit.get("new_parts", 0)}
+
+    return _run_here(
+        args,
+        _edit_request,
+        "edit",
+        lambda s: (
+            f"asset {s['asset']} version {s['version']} (parent {s['parent']}): "
+            f"{s['kept']} parts kept, {s['new_parts']} new, {s['faces']} faces"
+        ),
+        kept_and_new,
+    )
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
