@@ -25,11 +25,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-PG_ADMIN = os.environ.get(
-    "MESHRAG_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
-)
-REDIS = os.environ.get("MESHRAG_TEST_REDIS", "redis://127.0.0.1:6379") + "/12"
-
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -39,8 +34,8 @@ def main() -> int:
     args = ap.parse_args()
 
     import redis
-    from sqlalchemy import create_engine, text
 
+    from benchmarks.services import bench_env
     from schemas import GenerateRequest, JobState
     from worker.client import Client
     from worker.config import Settings
@@ -53,114 +48,97 @@ def main() -> int:
         prompt_path = tmp / "chair.ply"
         prompt_path.write_bytes(write_ply(sample_surface(chair(0), 8192, seed=0)))
 
-    r = redis.Redis.from_url(REDIS)
-    r.flushdb()
-    dbname = f"meshrag_bench_{uuid.uuid4().hex[:8]}"
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{dbname}"'))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
-    env.update(
-        {
-            "MESHRAG_HOME": str(tmp / "home"),
-            "MESHRAG_BLOB_URL": str(tmp / "blobs"),
-            "MESHRAG_DATABASE_URL": PG_ADMIN.rsplit("/", 1)[0] + f"/{dbname}",
-            "MESHRAG_BROKER_URL": REDIS,
-            "MESHRAG_RESULT_BACKEND": REDIS,
-            "BENCH_BROKER_URL": REDIS,
-            "PYTHONPATH": str(ROOT),
-            "PYTHONUNBUFFERED": "1",
-        }
-    )
-    cluster = Cluster(env=env, logs=tmp / "logs")
-    try:
-        client = Client(Settings.from_env(env))
-        client.rt.db.migrate()
-        for q in ("front", "gpu", "finalize"):
-            cluster.start(q, q)
-            cluster.start(f"bare-{q}", f"bench_{q}", app="benchmarks.bare_chord")
-        cluster.wait_ready()
-        os.environ["BENCH_BROKER_URL"] = REDIS
-        from benchmarks.bare_chord import app as bare_app
+    with bench_env(tmp, 12, "bench") as env:
+        env["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
+        r = redis.Redis.from_url(env["MESHRAG_BROKER_URL"])
+        cluster = Cluster(env=env, logs=tmp / "logs")
+        try:
+            client = Client(Settings.from_env(env))
+            client.rt.db.migrate()
+            for q in ("front", "gpu", "finalize"):
+                cluster.start(q, q)
+                cluster.start(f"bare-{q}", f"bench_{q}", app="benchmarks.bare_chord")
+            cluster.wait_ready()
+            os.environ["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
+            from benchmarks.bare_chord import app as bare_app
 
-        prompt = client.upload_prompt(prompt_path)
-        ours: list[dict[str, float]] = []
-        bare: list[float] = []
-        batches = 0
-        print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
-        for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
-            # Both sides: wall = from just before submit to the end timestamp the last task
-            # wrote (job.finished_at here, a Redis key for the bare chord), so how fast the
-            # caller polls does not enter either number.
-            t0 = time.time()
-            job = client.submit(GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size))
-            st = client.wait(job, timeout=300, poll=0.02)
-            if st.state is not JobState.succeeded or st.result is None or not st.finished_at:
-                raise SystemExit(f"job failed: {st.error}")
-            wall = st.finished_at.timestamp() - t0
-            parts = st.result.parts  # a new seed each run: no blob is a re-write of the last
-            batches = -(-parts // args.batch_size)
-            with client.rt.db.session() as s:
-                from storage import repo
+            prompt = client.upload_prompt(prompt_path)
+            ours: list[dict[str, float]] = []
+            bare: list[float] = []
+            batches = 0
+            print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
+            for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
+                # Both sides: wall = from just before submit to the end timestamp the last task
+                # wrote (job.finished_at here, a Redis key for the bare chord), so how fast the
+                # caller polls does not enter either number.
+                t0 = time.time()
+                job = client.submit(
+                    GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size)
+                )
+                st = client.wait(job, timeout=300, poll=0.02)
+                if st.state is not JobState.succeeded or st.result is None or not st.finished_at:
+                    raise SystemExit(f"job failed: {st.error}")
+                wall = st.finished_at.timestamp() - t0
+                parts = st.result.parts  # a new seed each run: no blob is a re-write of the last
+                batches = -(-parts // args.batch_size)
+                with client.rt.db.session() as s:
+                    from storage import repo
 
-                stats = repo.get_version(s, st.result.asset_id, None).stats
-            # compute = the pipeline's stages; "store" (blob writes, the version commit) is
-            # persistence, so it counts as overhead
-            compute = sum(v for k, v in st.result.stage_seconds.items() if k != "store")
-            in_tasks = sum(st.task_seconds.values())
-            row = {
-                "wall": wall,
-                "compute": compute,
-                "overhead": wall - compute,
-                "in_tasks": in_tasks,
-                "queued": wall - in_tasks,
-                "retrieve_ms": float(stats["retrieve_ms_median"]),
-                **st.result.stage_seconds,
-            }
+                    stats = repo.get_version(s, st.result.asset_id, None).stats
+                # compute = the pipeline's stages; "store" (blob writes, the version commit) is
+                # persistence, so it counts as overhead
+                compute = sum(v for k, v in st.result.stage_seconds.items() if k != "store")
+                in_tasks = sum(st.task_seconds.values())
+                row = {
+                    "wall": wall,
+                    "compute": compute,
+                    "overhead": wall - compute,
+                    "in_tasks": in_tasks,
+                    "queued": wall - in_tasks,
+                    "retrieve_ms": float(stats["retrieve_ms_median"]),
+                    **st.result.stage_seconds,
+                }
 
-            run = uuid.uuid4().hex
-            t0 = time.time()
-            bare_app.send_task(
-                "bare.plan", args=[run, batches], queue="bench_front", ignore_result=True
+                run = uuid.uuid4().hex
+                t0 = time.time()
+                bare_app.send_task(
+                    "bare.plan", args=[run, batches], queue="bench_front", ignore_result=True
+                )
+                while (done := r.get(f"bare:done:{run}")) is None:
+                    time.sleep(0.02)
+                bare_wall = float(done) - t0
+                if i > 0:
+                    ours.append(row)
+                    bare.append(bare_wall)
+
+            med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
+            print(f"\nparts {parts}, batches {batches} (batch size {args.batch_size})")
+            print("per-stage compute seconds (median):")
+            for stage in ("load", "segment", "generate", "retrieve", "assemble", "store"):
+                if stage in med:
+                    print(f"  {stage:<9} {med[stage]:8.4f}")
+            print(
+                f"retrieval per part, median of job medians: {med['retrieve_ms']:.2f} ms "
+                f"(target < 10 ms)"
             )
-            while (done := r.get(f"bare:done:{run}")) is None:
-                time.sleep(0.02)
-            bare_wall = float(done) - t0
-            if i > 0:
-                ours.append(row)
-                bare.append(bare_wall)
-
-        med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
-        print(f"\nparts {parts}, batches {batches} (batch size {args.batch_size})")
-        print("per-stage compute seconds (median):")
-        for stage in ("load", "segment", "generate", "retrieve", "assemble", "store"):
-            if stage in med:
-                print(f"  {stage:<9} {med[stage]:8.4f}")
-        print(
-            f"retrieval per part, median of job medians: {med['retrieve_ms']:.2f} ms "
-            f"(target < 10 ms)"
-        )
-        bare_med = statistics.median(bare)
-        print("\n                               median s")
-        print(f"  meshrag wall                 {med['wall']:8.4f}")
-        print(f"  meshrag compute (stages)     {med['compute']:8.4f}")
-        print(f"  meshrag inside tasks         {med['in_tasks']:8.4f}")
-        print(
-            f"  overhead = wall - compute    {med['overhead']:8.4f}"
-            f"   {med['overhead'] / bare_med:6.2f}x bare   (queue + DB + blobs + submit)"
-        )
-        print(
-            f"  queued = wall - in tasks     {med['queued']:8.4f}"
-            f"   {med['queued'] / bare_med:6.2f}x bare   (queue hops alone)"
-        )
-        print(f"  bare chord wall              {bare_med:8.4f}   (same shape, no work)")
-        print("  target: overhead within 2x of the bare chord")
-        return 0
-    finally:
-        cluster.stop_all()
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)'))
-        r.flushdb()
+            bare_med = statistics.median(bare)
+            print("\n                               median s")
+            print(f"  meshrag wall                 {med['wall']:8.4f}")
+            print(f"  meshrag compute (stages)     {med['compute']:8.4f}")
+            print(f"  meshrag inside tasks         {med['in_tasks']:8.4f}")
+            print(
+                f"  overhead = wall - compute    {med['overhead']:8.4f}"
+                f"   {med['overhead'] / bare_med:6.2f}x bare   (queue + DB + blobs + submit)"
+            )
+            print(
+                f"  queued = wall - in tasks     {med['queued']:8.4f}"
+                f"   {med['queued'] / bare_med:6.2f}x bare   (queue hops alone)"
+            )
+            print(f"  bare chord wall              {bare_med:8.4f}   (same shape, no work)")
+            print("  target: overhead within 2x of the bare chord")
+            return 0
+        finally:
+            cluster.stop_all()
 
 
 if __name__ == "__main__":

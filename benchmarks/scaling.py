@@ -19,22 +19,15 @@ Cross-job batching (one GPU call filled from several jobs) is not implemented: n
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-
-PG_ADMIN = os.environ.get(
-    "MESHRAG_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
-)
-REDIS = os.environ.get("MESHRAG_TEST_REDIS", "redis://127.0.0.1:6379") + "/11"
 
 
 def run_jobs(client: Any, requests: Sequence[Any], timeout: float = 600.0) -> float:
@@ -59,8 +52,8 @@ def main() -> int:
     args = ap.parse_args()
 
     import redis
-    from sqlalchemy import create_engine, text
 
+    from benchmarks.services import bench_env
     from schemas import GenerateRequest
     from worker.client import Client
     from worker.config import Settings
@@ -68,81 +61,67 @@ def main() -> int:
     from worker.pipeline.samples import chair, sample_surface, write_ply
 
     tmp = Path(tempfile.mkdtemp(prefix="meshrag-scaling-"))
-    r = redis.Redis.from_url(REDIS)
-    r.flushdb()
-    dbname = f"meshrag_scaling_{uuid.uuid4().hex[:8]}"
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{dbname}"'))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
-    env.update(
-        {
-            "MESHRAG_HOME": str(tmp / "home"),
-            "MESHRAG_BLOB_URL": str(tmp / "blobs"),
-            "MESHRAG_DATABASE_URL": PG_ADMIN.rsplit("/", 1)[0] + f"/{dbname}",
-            "MESHRAG_BROKER_URL": REDIS,
-            "MESHRAG_RESULT_BACKEND": REDIS,
-            "PYTHONPATH": str(ROOT),
-            "PYTHONUNBUFFERED": "1",
-        }
-    )
-    client = Client(Settings.from_env(env))
-    client.rt.db.migrate()
-    full = tmp / "chair.ply"
-    full.write_bytes(write_ply(sample_surface(chair(0), 8192, seed=0)))
-    small = tmp / "small.ply"
-    small.write_bytes(write_ply(sample_surface(chair(1), 1024, seed=1)))
-    full_prompt, small_prompt = client.upload_prompt(full), client.upload_prompt(small)
-    rows_a: list[tuple[int, int, float]] = []
-    rows_b: list[tuple[int, int, float]] = []
-    cluster: Cluster | None = None
-    try:
-        for w in [int(x) for x in args.workers.split(",") if x]:
-            cluster = Cluster(env=env, logs=tmp / f"logs-a{w}")
-            for n in range(w):
-                cluster.start(f"all{n}", "front,gpu,finalize")
-            cluster.wait_ready()
-            n_jobs = args.jobs_per_worker * max(w, 2)
-            requests = [
-                GenerateRequest(prompt=full_prompt, seed=1000 * w + i) for i in range(n_jobs)
-            ]
-            run_jobs(client, requests[:1])  # warm-up (imports, first connections)
-            wall = run_jobs(client, requests)
-            rows_a.append((w, n_jobs, wall))
-            print(f"  real pipeline, {w} worker(s): {n_jobs} jobs in {wall:.2f} s", file=sys.stderr)
-            cluster.stop_all()
-            r.flushdb()
-        for g in [int(x) for x in args.gpus.split(",") if x]:
-            cluster = Cluster(env=env, logs=tmp / f"logs-b{g}")
-            for n in range(2):
-                cluster.start(f"front{n}", "front", pool="solo")
-                cluster.start(f"finalize{n}", "finalize", pool="solo")
-            for n in range(g):
-                cluster.start(f"gpu{n}", "gpu", pool="solo")
-            cluster.wait_ready(timeout=240)
-            n_jobs = args.jobs_per_worker * g
-
-            def standin(i: int, g: int = g) -> GenerateRequest:
-                return GenerateRequest(
-                    prompt=small_prompt,
-                    segmenter="whole",
-                    generator="standin",
-                    generator_config={"seconds_per_call": args.call_seconds},
-                    seed=100_000 * g + i,
+    with bench_env(tmp, 11, "scaling") as env:
+        redis_db = redis.Redis.from_url(env["MESHRAG_BROKER_URL"])
+        client = Client(Settings.from_env(env))
+        client.rt.db.migrate()
+        full = tmp / "chair.ply"
+        full.write_bytes(write_ply(sample_surface(chair(0), 8192, seed=0)))
+        small = tmp / "small.ply"
+        small.write_bytes(write_ply(sample_surface(chair(1), 1024, seed=1)))
+        full_prompt, small_prompt = client.upload_prompt(full), client.upload_prompt(small)
+        rows_a: list[tuple[int, int, float]] = []
+        rows_b: list[tuple[int, int, float]] = []
+        cluster: Cluster | None = None
+        try:
+            for w in [int(x) for x in args.workers.split(",") if x]:
+                cluster = Cluster(env=env, logs=tmp / f"logs-a{w}")
+                for n in range(w):
+                    cluster.start(f"all{n}", "front,gpu,finalize")
+                cluster.wait_ready()
+                n_jobs = args.jobs_per_worker * max(w, 2)
+                requests = [
+                    GenerateRequest(prompt=full_prompt, seed=1000 * w + i) for i in range(n_jobs)
+                ]
+                run_jobs(client, requests[:1])  # warm-up (imports, first connections)
+                wall = run_jobs(client, requests)
+                rows_a.append((w, n_jobs, wall))
+                print(
+                    f"  real pipeline, {w} worker(s): {n_jobs} jobs in {wall:.2f} s",
+                    file=sys.stderr,
                 )
+                cluster.stop_all()
+                redis_db.flushdb()
+            for g in [int(x) for x in args.gpus.split(",") if x]:
+                cluster = Cluster(env=env, logs=tmp / f"logs-b{g}")
+                for n in range(2):
+                    cluster.start(f"front{n}", "front", pool="solo")
+                    cluster.start(f"finalize{n}", "finalize", pool="solo")
+                for n in range(g):
+                    cluster.start(f"gpu{n}", "gpu", pool="solo")
+                cluster.wait_ready(timeout=240)
+                n_jobs = args.jobs_per_worker * g
 
-            run_jobs(client, [standin(-1)])  # warm-up
-            wall = run_jobs(client, [standin(i) for i in range(n_jobs)])
-            rows_b.append((g, n_jobs, wall))
-            print(f"  stand-in, {g} GPU worker(s): {n_jobs} jobs in {wall:.2f} s", file=sys.stderr)
-            cluster.stop_all()
-            r.flushdb()
-    finally:
-        if cluster is not None:  # a failed run must not leave workers on this broker
-            cluster.stop_all()
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)'))
-        r.flushdb()
+                def standin(i: int, g: int = g) -> GenerateRequest:
+                    return GenerateRequest(
+                        prompt=small_prompt,
+                        segmenter="whole",
+                        generator="standin",
+                        generator_config={"seconds_per_call": args.call_seconds},
+                        seed=100_000 * g + i,
+                    )
+
+                run_jobs(client, [standin(-1)])  # warm-up
+                wall = run_jobs(client, [standin(i) for i in range(n_jobs)])
+                rows_b.append((g, n_jobs, wall))
+                print(
+                    f"  stand-in, {g} GPU worker(s): {n_jobs} jobs in {wall:.2f} s", file=sys.stderr
+                )
+                cluster.stop_all()
+                redis_db.flushdb()
+        finally:
+            if cluster is not None:  # a failed run must not leave workers on this broker
+                cluster.stop_all()
 
     print("\n1. real pipeline (convex + auto, chair, 8,192 points), every queue on each worker")
     print(f"  {'workers':>7} {'jobs':>5} {'wall s':>8} {'jobs/s':>8} {'speedup':>8}")

@@ -22,7 +22,6 @@ MESHRAG_HOME by default), so the whole job path is measured, as a user would see
 from __future__ import annotations
 
 import io
-import json
 import time
 import uuid
 from collections.abc import Mapping
@@ -244,15 +243,9 @@ class EditEvalReport:
         }
 
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "settings": self.settings,
-                "summary": self.summary(),
-                "objects": [o.as_dict() for o in self.objects],
-            },
-            indent=2,
-            default=float,
-        )
+        from worker.evaluate import report_json
+
+        return report_json(self.settings, self.summary(), [o.as_dict() for o in self.objects])
 
     def to_markdown(self) -> str:
         s = self.summary()

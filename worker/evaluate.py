@@ -43,6 +43,15 @@ HIGHER_IS_BETTER = {
 }
 
 
+def report_json(
+    settings: dict[str, Any], summary: dict[str, Any], objects: list[dict[str, Any]]
+) -> str:
+    """An evaluation report as JSON: its settings, its summary, one row per object."""
+    return json.dumps(
+        {"settings": settings, "summary": summary, "objects": objects}, indent=2, default=float
+    )
+
+
 def load_mesh(path: Path) -> MeshData:
     """Any mesh file trimesh reads (scenes are concatenated in their world frame)."""
     import trimesh
@@ -176,15 +185,7 @@ class EvalReport:
         }
 
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "settings": self.settings,
-                "summary": self.summary(),
-                "objects": [o.as_dict() for o in self.objects],
-            },
-            indent=2,
-            default=float,
-        )
+        return report_json(self.settings, self.summary(), [o.as_dict() for o in self.objects])
 
     def to_markdown(self) -> str:
         s = self.summary()
