@@ -364,39 +364,25 @@ def generate_batch(
             if p.status != "done"
         ]
         attempts = repo.count_part_attempt(s, job_id, [t[0] for t in todo]) if todo else {}
-    poisoned = [t for t in todo if attempts.get(t[0], 0) > rt.settings.max_attempts]
-    if poisoned:
-        # these parts were being generated each time a worker died: never again
-        message = (
-            f"generation was interrupted {rt.settings.max_attempts} times (its worker was "
-            "lost each time); the part is given up"
-        )
-        with rt.db.session() as s:
-            repo.update_parts(
-                s,
-                job_id,
-                {
-                    t[0]: {
-                        "status": "failed",
-                        "mesh_key": None,
-                        "faces": None,
-                        "error": message,
-                        "seconds": None,
-                    }
-                    for t in poisoned
-                },
-            )
-        todo = [t for t in todo if t not in poisoned]
-    if not todo:
-        status = "failed" if poisoned else "done"
-        return {
-            "batch": batch,
-            "status": status,
-            "parts": [
-                {"index": t[0], "status": "failed", "mesh": None, "error": message}
-                for t in poisoned
-            ],
+    # parts that were being generated each time a worker died: never again
+    given_up = {
+        t[0]: {
+            "status": "failed",
+            "mesh_key": None,
+            "faces": None,
+            "error": f"generation was interrupted {rt.settings.max_attempts} times (its "
+            "worker was lost each time); the part is given up",
+            "seconds": None,
         }
+        for t in todo
+        if attempts.get(t[0], 0) > rt.settings.max_attempts
+    }
+    todo = [t for t in todo if t[0] not in given_up]
+    if not todo:
+        if given_up:
+            with rt.db.session() as s:
+                repo.update_parts(s, job_id, given_up)
+        return _batch_result(batch, given_up)
     clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
     generator = GENERATORS.cached(gen_name, gen_config)
     batch_error = ""
@@ -414,8 +400,7 @@ def generate_batch(
         )
         outcomes = None
 
-    results: list[dict[str, Any]] = []
-    updates: dict[int, dict[str, Any]] = {}
+    updates: dict[int, dict[str, Any]] = dict(given_up)
     good = [
         (k, o.mesh)
         for k, o in enumerate(outcomes or [])
@@ -443,14 +428,6 @@ def generate_batch(
             )
             updates[index] = {"status": "failed", "mesh_key": None, "faces": None, "error": err}
         updates[index]["seconds"] = seconds / len(todo)
-        results.append(
-            {
-                "index": index,
-                "status": updates[index]["status"],
-                "mesh": updates[index]["mesh_key"],
-                "error": updates[index]["error"],
-            }
-        )
     with rt.db.session() as s:
         repo.record_blobs(s, blobs)
         repo.update_parts(s, job_id, updates)
@@ -464,9 +441,19 @@ def generate_batch(
         )
     if on_progress is not None:
         on_progress(Stage.generate, progress)
-    failed = sum(r["status"] == "failed" for r in results)
-    status = "done" if failed == 0 else ("failed" if failed == len(results) else "partial")
-    return {"batch": batch, "status": status, "parts": results}
+    return _batch_result(batch, updates)
+
+
+def _batch_result(batch: int, updates: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """The generate task's small result: ``{"batch", "status", "parts"}`` from the part
+    updates it wrote (status done, partial or failed)."""
+    parts = [
+        {"index": i, "status": u["status"], "mesh": u["mesh_key"], "error": u["error"]}
+        for i, u in updates.items()
+    ]
+    failed = sum(r["status"] == "failed" for r in parts)
+    status = "done" if failed == 0 else ("failed" if failed == len(parts) else "partial")
+    return {"batch": batch, "status": status, "parts": parts}
 
 
 # -- finalize -----------------------------------------------------------------------------
