@@ -216,10 +216,8 @@ def check_edit(rt: Any, request: EditRequest) -> uuid.UUID:
     guidance = request.guidance
     if isinstance(guidance, PartOps):
         manifest = VersionManifest.model_validate_json(rt.blobs.get(manifest_key))
-        resolve_parts(manifest, guidance.remove + guidance.regenerate)
-        gone = set(guidance.remove) | set(guidance.regenerate)
-        if len(resolve_parts(manifest, sorted(gone))) == len(manifest.parts) and not (
-            guidance.add or guidance.regenerate
-        ):
+        removed = set(resolve_parts(manifest, guidance.remove))
+        resolve_parts(manifest, guidance.regenerate)  # named parts must exist too
+        if len(removed) == len(manifest.parts) and not (guidance.add or guidance.regenerate):
             raise InvalidRequest("the edit removes every part: nothing would be left")
     return base_id
