@@ -17,6 +17,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     MetaData,
     String,
@@ -122,8 +123,14 @@ class Job(Base):
 
 
 class Part(Base):
+    """One part of a job: pending → claimed (by one generator call, under a lease) → done
+    or failed."""
+
     __tablename__ = "parts"
-    __table_args__ = (UniqueConstraint("job_id", "index", name="uq_parts_job_index"),)
+    __table_args__ = (
+        UniqueConstraint("job_id", "index", name="uq_parts_job_index"),
+        Index("ix_parts_pool_status", "pool", "status"),
+    )
 
     id: Mapped[uuid.UUID] = mapped_column(Uuid, primary_key=True, default=uuid.uuid4)
     job_id: Mapped[uuid.UUID] = mapped_column(Uuid, ForeignKey("jobs.id"), index=True)
@@ -139,4 +146,12 @@ class Part(Base):
     seconds: Mapped[float | None] = mapped_column(Float)
     #: deliveries of this part's generation (a part that kills its worker stops after N)
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    #: which parts may share a generator call: the generator's name and config
+    pool: Mapped[str | None] = mapped_column(String(500))
+    #: the part's own generation seed (the job's seed plus the part's index)
+    seed: Mapped[int | None] = mapped_column(BigInteger)
+    #: the generator call that holds (or held) the part; its worker; the lease's last renewal
+    claim: Mapped[uuid.UUID | None] = mapped_column(Uuid)
+    claimed_by: Mapped[str | None] = mapped_column(String(200))
+    claimed_at: Mapped[datetime | None] = mapped_column()
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

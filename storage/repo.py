@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import bindparam, delete, func, insert, select, update
+from sqlalchemy import and_, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -382,18 +384,30 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
     )
 
 
-def count_part_attempt(
-    session: Session, job_id: uuid.UUID, indices: Sequence[int]
-) -> dict[int, int]:
-    """One more delivery of these parts' generation; returns index -> attempts now
-    (one UPDATE … RETURNING: this runs on every generation batch)."""
-    rows = session.execute(
-        update(Part)
-        .where(Part.job_id == job_id, Part.index.in_(list(indices)))
-        .values(attempts=Part.attempts + 1)
-        .returning(Part.index, Part.attempts)
-    ).all()
-    return {int(index): int(attempts) for index, attempts in rows}
+def lock_unfinished(session: Session, job_id: uuid.UUID) -> bool:
+    """Lock the job's row (``FOR UPDATE``) and say whether it is still unfinished: two
+    finalizers of one job (a redelivered message, a requeue) commit one version between them."""
+    status = session.scalar(select(Job.status).where(Job.id == job_id).with_for_update())
+    if status is None:
+        raise NotFound(f"job {job_id} does not exist")
+    return status not in FINISHED
+
+
+def planning_jobs(session: Session, since: datetime) -> int:
+    """Running jobs that are still loading, lifting or segmenting (their parts are about
+    to arrive) and moved after ``since``."""
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(Job)
+            .where(
+                Job.status == JobState.running.value,
+                Job.stage.in_(["load", "lift", "segment"]),
+                Job.updated_at >= since,
+            )
+        )
+        or 0
+    )
 
 
 def touch_job(session: Session, job_id: uuid.UUID) -> None:
@@ -442,6 +456,166 @@ def update_parts(session: Session, job_id: uuid.UUID, updates: dict[int, dict[st
     session.execute(stmt, rows)
 
 
+#: a part being generated: held by one generator call (``Part.claim``) under a lease
+CLAIMED = "claimed"
+OPEN = ("pending", CLAIMED)
+
+
+@dataclass(frozen=True)
+class ClaimedPart:
+    """A part a generator call holds: where its points are, its seed, its deliveries."""
+
+    job_id: uuid.UUID
+    index: int
+    segment: int
+    points_key: str
+    seed: int | None
+    attempts: int
+
+
+def _takeable(lease_cutoff: datetime) -> Any:
+    return or_(
+        Part.status == "pending",
+        and_(Part.status == CLAIMED, Part.claimed_at < lease_cutoff),
+    )
+
+
+def claim_parts(
+    session: Session,
+    *,
+    job_id: uuid.UUID,
+    batch: int | None,
+    pool: str | None,
+    limit: int,
+    claim: uuid.UUID,
+    worker: str,
+    lease_cutoff: datetime,
+    fill: bool,
+) -> list[ClaimedPart]:
+    """Claim parts for one generator call: the job's batch (``batch``; None: none of its
+    own) that are pending or whose claim's lease ran out before ``lease_cutoff`` (their
+    worker was lost), then — with ``fill`` — other unfinished, uncanceled jobs' takeable
+    parts of the same ``pool`` (same generator and config), most urgent job first, up to
+    ``limit`` parts in all.
+
+    Rows another transaction has locked are skipped (``FOR UPDATE SKIP LOCKED`` on
+    PostgreSQL), and the UPDATE checks again that each part is still takeable, so two
+    workers never hold one part. Each claimed part's ``attempts`` goes up by one.
+    """
+    takeable = _takeable(lease_cutoff)
+    ids: list[uuid.UUID] = []
+    if batch is not None:
+        own = (
+            select(Part.id)
+            .where(Part.job_id == job_id, Part.batch == batch, takeable)
+            .order_by(Part.index)
+            .limit(limit)
+            .with_for_update(skip_locked=True)
+        )
+        ids += session.scalars(own).all()
+    if fill and pool is not None and len(ids) < limit:
+        others = (
+            select(Part.id)
+            .join(Job, Job.id == Part.job_id)
+            .where(
+                Part.pool == pool,
+                takeable,
+                *([Part.id.not_in(ids)] if ids else []),
+                Job.status.not_in(FINISHED),
+                Job.cancel_requested.is_(False),
+            )
+            .order_by(Job.priority, Job.created_at, Part.job_id, Part.index)
+            .limit(limit - len(ids))
+            .with_for_update(of=Part, skip_locked=True)
+        )
+        ids += session.scalars(others).all()
+    if not ids:
+        return []
+    now = utcnow()
+    rows = session.execute(
+        update(Part)
+        .where(Part.id.in_(ids), takeable)
+        .values(
+            status=CLAIMED,
+            claim=claim,
+            claimed_by=worker,
+            claimed_at=now,
+            attempts=Part.attempts + 1,
+            updated_at=now,
+        )
+        .returning(Part.job_id, Part.index, Part.segment, Part.points_key, Part.seed, Part.attempts)
+    ).all()
+    out = [
+        ClaimedPart(
+            job_id=job,
+            index=int(index),
+            segment=int(segment),
+            points_key=str(points_key),
+            seed=None if seed is None else int(seed),
+            attempts=int(attempts),
+        )
+        for job, index, segment, points_key, seed, attempts in rows
+    ]
+    return sorted(out, key=lambda p: (p.job_id != job_id, str(p.job_id), p.index))
+
+
+def renew_claim(session: Session, claim: uuid.UUID) -> int:
+    """Renew the lease of the parts ``claim`` still holds, and mark their jobs as moving
+    (the reaper leaves them alone). Returns how many parts it holds."""
+    now = utcnow()
+    held = session.execute(
+        update(Part)
+        .where(Part.claim == claim, Part.status == CLAIMED)
+        .values(claimed_at=now)
+        .returning(Part.job_id)
+    ).all()
+    jobs = {r.job_id for r in held}
+    if jobs:
+        session.execute(update(Job).where(Job.id.in_(jobs)).values(updated_at=now))
+    return len(held)
+
+
+def release_claim(session: Session, claim: uuid.UUID) -> None:
+    """Give back the parts ``claim`` still holds (its call failed before writing them)."""
+    session.execute(
+        update(Part)
+        .where(Part.claim == claim, Part.status == CLAIMED)
+        .values(status="pending", claimed_at=None, updated_at=utcnow())
+    )
+
+
+def finish_claimed(
+    session: Session, claim: uuid.UUID, updates: dict[tuple[uuid.UUID, int], dict[str, Any]]
+) -> None:
+    """Write a generator call's results onto its parts by (job, index), in one
+    executemany; a part that ``claim`` no longer holds (its lease ran out and another
+    worker took it over) is left to that worker."""
+    if not updates:
+        return
+    table = Part.__table__
+    keys = sorted({k for u in updates.values() for k in u})
+    stmt = (
+        update(table)  # type: ignore[arg-type]
+        .where(table.c.job_id == bindparam("b_job"))
+        .where(table.c.index == bindparam("b_index"))
+        .where(table.c.claim == bindparam("b_claim"))
+        .where(table.c.status == CLAIMED)
+        .values({k: bindparam(f"v_{k}") for k in [*keys, "updated_at"]})
+    )
+    now = utcnow()
+    rows = [
+        {
+            "b_job": job,
+            "b_index": index,
+            "b_claim": claim,
+            "v_updated_at": now,
+            **{f"v_{k}": u.get(k) for k in keys},
+        }
+        for (job, index), u in updates.items()
+    ]
+    session.execute(stmt, rows)
+
+
 def parts_of(session: Session, job_id: uuid.UUID, batch: int | None = None) -> Sequence[Part]:
     stmt = select(Part).where(Part.job_id == job_id)
     if batch is not None:
@@ -451,7 +625,7 @@ def parts_of(session: Session, job_id: uuid.UUID, batch: int | None = None) -> S
 
 def generation_progress(session: Session, job_id: uuid.UUID) -> float:
     total, done = session.execute(
-        select(func.count(), func.count().filter(Part.status != "pending")).where(
+        select(func.count(), func.count().filter(Part.status.not_in(OPEN))).where(
             Part.job_id == job_id
         )
     ).one()

@@ -18,6 +18,22 @@ QUEUES = ("front", "gpu", "finalize")
 TASK_TIME_LIMIT_S = 3600
 VISIBILITY_TIMEOUT_S = 2 * TASK_TIME_LIMIT_S
 
+
+def visibility_timeout_s() -> float:
+    """``MESHRAG_VISIBILITY_TIMEOUT_S`` or 7200 s: how long the broker waits before it hands
+    a message whose worker died (kill -9, lost machine) to another worker. Lower it only
+    with tasks that are all shorter: a part already being generated is not generated twice
+    (its claim holds a lease), but the task itself runs again."""
+    raw = os.environ.get("MESHRAG_VISIBILITY_TIMEOUT_S")
+    try:
+        value = float(raw) if raw else float(VISIBILITY_TIMEOUT_S)
+    except ValueError:
+        raise ValueError(f"MESHRAG_VISIBILITY_TIMEOUT_S must be a number, not {raw!r}") from None
+    if value <= 0:
+        raise ValueError("MESHRAG_VISIBILITY_TIMEOUT_S must be > 0")
+    return value
+
+
 TASK_PLAN = "meshrag.plan"
 TASK_GENERATE = "meshrag.generate_parts"
 TASK_FINALIZE = "meshrag.finalize"
@@ -27,6 +43,7 @@ TASK_ON_ERROR = "meshrag.on_chord_error"
 def make_app(settings: Settings | None = None) -> Celery:
     settings = settings or Settings.from_env()
     broker = settings.broker_url or "memory://"
+    visibility = visibility_timeout_s()
     app = Celery(
         "meshrag", broker=broker, backend=settings.result_backend or None, include=["worker.tasks"]
     )
@@ -41,12 +58,14 @@ def make_app(settings: Settings | None = None) -> Celery:
         task_time_limit=TASK_TIME_LIMIT_S,
         task_soft_time_limit=TASK_TIME_LIMIT_S - 60,
         broker_transport_options={
-            "visibility_timeout": VISIBILITY_TIMEOUT_S,
+            "visibility_timeout": visibility,
+            # how often a worker looks for messages past the visibility timeout
+            "unacked_restore_interval": min(10.0, max(1.0, visibility / 2)),
             "queue_order_strategy": "priority",
             "priority_steps": list(range(10)),
             "socket_connect_timeout": 5,
         },
-        result_backend_transport_options={"visibility_timeout": VISIBILITY_TIMEOUT_S},
+        result_backend_transport_options={"visibility_timeout": visibility},
         result_expires=24 * 3600,
         task_queues=[Queue(q) for q in QUEUES],
         task_default_queue="front",

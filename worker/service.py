@@ -15,7 +15,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -34,6 +34,14 @@ from worker.pipeline.types import IntArray, PointCloud
 log = logging.getLogger("meshrag.service")
 
 ProgressFn = Callable[[str, float], None]
+T = TypeVar("T")
+
+
+class PartsStillOpen(RuntimeError):
+    """Finalize ran while some parts were still pending or claimed (a chord counted a
+    redelivered batch twice, or a requeue re-planned the job): a transient error, so the
+    task retries with backoff instead of failing the job."""
+
 
 #: A version is still made when the failed parts hold at most this share of the points.
 MAX_FAILED_POINT_SHARE = 0.10
@@ -178,6 +186,8 @@ def plan(
         seg_ref = rt.blobs.put(cloud_to_npz(cloud, labels), "application/x-npz")
         segments, counts = np.unique(labels, return_counts=True)
         batches = make_batches(len(segments), request.batch_size)
+        gen_name, gen_config, gen_seed = _generation(request, edit_record)
+        pool = pool_key(gen_name, gen_config)
         rows = [
             {
                 "index": i,
@@ -185,6 +195,8 @@ def plan(
                 "segment": int(segments[i]),
                 "point_count": int(counts[i]),
                 "points_key": seg_ref.key,
+                "pool": pool,
+                "seed": gen_seed + i,
             }
             for b, members in enumerate(batches)
             for i in members
@@ -334,21 +346,67 @@ def _part_clouds(rt: Runtime, parts: list[tuple[int, str]]) -> list[PointCloud]:
     return out
 
 
+def pool_key(generator: str, config: dict[str, Any]) -> str:
+    """Which parts may share a generator call: same generator, same config."""
+    return json.dumps([generator, config], sort_keys=True, separators=(",", ":"))
+
+
+def worker_name() -> str:
+    """This process, as claims record it: ``host:pid``."""
+    import os
+    import socket
+
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
 def generate_batch(
     rt: Runtime,
     job_id: uuid.UUID,
     batch: int,
     on_progress: ProgressFn | None = None,
     started: float | None = None,
+    *,
+    fill: bool | None = None,
 ) -> dict[str, Any]:
-    """Generate every pending part of one batch as one generator call.
+    """Generate every open part of one batch of the job, returning when none is open.
+
+    Each generator call claims its parts (:func:`storage.repo.claim_parts`): the batch's
+    pending parts, and with ``fill`` (default: ``MESHRAG_CROSS_JOB``, on with a broker)
+    other jobs' waiting parts of the same generator and config, up to the job's batch size
+    (cross-job batching). A batch that is not full waits once, ``MESHRAG_BATCH_FLUSH_MS``,
+    when other jobs are still being planned. Results go to each part's own job; a part's
+    seed is its own (job seed + part index), so its mesh does not depend on the batch.
+    Parts of this batch that another worker holds are waited for; when that worker stops
+    renewing its lease (``MESHRAG_PART_LEASE_S``: it was killed) they are taken over.
 
     Never raises for a bad part: a part's failure is recorded on its row and in the
     returned ``{"batch", "status", "parts"}`` dict; the finalizer decides what it means.
     """
-    from worker.pipeline.assemble import mesh_to_ply
-    from worker.pipeline.generate import GENERATORS
+    from datetime import timedelta
 
+    from storage.models import utcnow
+
+    fill = rt.settings.cross_job_batching if fill is None else fill
+    lease = timedelta(seconds=rt.settings.part_lease_s)
+    worker = worker_name()
+
+    def claim_more(s: Any, claim: uuid.UUID) -> list[repo.ClaimedPart]:
+        return repo.claim_parts(
+            s,
+            job_id=job_id,
+            batch=batch,
+            pool=pool,
+            limit=limit,
+            claim=claim,
+            worker=worker,
+            lease_cutoff=utcnow() - lease,
+            fill=fill,
+        )
+
+    def own_batch(s: Any) -> tuple[dict[str, Any] | None, bool]:
+        return _own_batch(s, job_id, batch, started, utcnow() - lease)
+
+    claim = uuid.uuid4()
     with rt.db.session() as s:
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
@@ -358,15 +416,146 @@ def generate_batch(
             return {"batch": batch, "status": "canceled", "parts": []}
         request = _request(job.kind, job.request)
         gen_name, gen_config, gen_seed = _generation(request, job.edit)
-        todo = [
-            (p.index, p.segment, p.points_key)
-            for p in repo.parts_of(s, job_id, batch)
-            if p.status != "done"
-        ]
-        attempts = repo.count_part_attempt(s, job_id, [t[0] for t in todo]) if todo else {}
+        pool = pool_key(gen_name, gen_config)
+        limit = request.batch_size
+        claimed = claim_more(s, claim)
+    flushed = False
+    while True:
+        if fill and claimed and len(claimed) < limit and not flushed:
+            flushed = True
+            claimed += _flush_wait(rt, pool, limit - len(claimed), claim, worker, lease)
+        if claimed:
+            progress, (result, takeable) = _generate_claimed(
+                rt, claim, claimed, gen_name, gen_config, gen_seed, then=own_batch
+            )
+            if on_progress is not None and job_id in progress:
+                on_progress(Stage.generate, progress[job_id])
+        else:
+            with rt.db.session() as s:
+                result, takeable = own_batch(s)
+        if result is not None:
+            return result
+        if not takeable:  # another worker generates them now: wait for it (or its lease)
+            time.sleep(min(0.25, rt.settings.part_lease_s / 10))
+        claim = uuid.uuid4()
+        with rt.db.session() as s:
+            claimed = claim_more(s, claim)
+
+
+def _own_batch(
+    s: Any, job_id: uuid.UUID, batch: int, started: float | None, lease_cutoff: Any
+) -> tuple[dict[str, Any] | None, bool]:
+    """Where the job's batch stands: (the task's result once no part is open — or the
+    job finished or was canceled —, else None; whether an open part may be taken now)."""
+    job = repo.get_job(s, job_id)
+    if JobState(job.status).finished:
+        return {"batch": batch, "status": "skipped", "parts": []}, False
+    if job.cancel_requested:
+        repo.cancel_job(s, job_id)
+        return {"batch": batch, "status": "canceled", "parts": []}, False
+    rows = repo.parts_of(s, job_id, batch)
+    open_parts = [p for p in rows if p.status in repo.OPEN]
+    if not open_parts:
+        repo.add_seconds(s, job_id, tasks={"generate": _since(started)})
+        return _batch_result(
+            batch,
+            {p.index: {"status": p.status, "mesh_key": p.mesh_key, "error": p.error} for p in rows},
+        ), False
+    takeable = any(
+        p.status == "pending" or _aware(p.claimed_at or lease_cutoff) < lease_cutoff
+        for p in open_parts
+    )
+    return None, takeable
+
+
+def _aware(t: Any) -> Any:
+    """SQLite hands timestamps back naive (they are UTC)."""
+    from datetime import UTC
+
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t
+
+
+def _flush_wait(
+    rt: Runtime, pool: str, room: int, claim: uuid.UUID, worker: str, lease: Any
+) -> list[repo.ClaimedPart]:
+    """Wait ``batch_flush_s`` for parts of jobs that are being planned now, then claim up
+    to ``room`` more of the pool's parts under the same claim (nothing when none is)."""
+    from datetime import timedelta
+
+    from storage.models import utcnow
+
+    if rt.settings.batch_flush_s <= 0:
+        return []
+    recent = utcnow() - timedelta(seconds=max(rt.settings.part_lease_s, 10.0))
+    with rt.db.session() as s:
+        if not repo.planning_jobs(s, recent):
+            return []
+    time.sleep(rt.settings.batch_flush_s)
+    with rt.db.session() as s:
+        return repo.claim_parts(
+            s,
+            job_id=uuid.UUID(int=0),
+            batch=None,
+            pool=pool,
+            limit=room,
+            claim=claim,
+            worker=worker,
+            lease_cutoff=utcnow() - lease,
+            fill=True,
+        )
+
+
+class _LeaseRenewal:
+    """Renews a claim's lease from a thread every third of the lease while the generator
+    runs (a killed worker stops renewing, and its parts are taken over)."""
+
+    def __init__(self, rt: Runtime, claim: uuid.UUID) -> None:
+        import threading
+
+        self.rt, self.claim = rt, claim
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="meshrag-lease", daemon=True)
+
+    def _run(self) -> None:
+        interval = self.rt.settings.part_lease_s / 3
+        while not self.stop.wait(interval):
+            try:
+                with self.rt.db.session() as s:
+                    repo.renew_claim(s, self.claim)
+            except Exception:  # the next renewal tries again; the lease is 3 intervals
+                log.warning("could not renew claim %s", self.claim, exc_info=True)
+
+    def __enter__(self) -> _LeaseRenewal:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5)
+
+
+def _generate_claimed(
+    rt: Runtime,
+    claim: uuid.UUID,
+    claimed: list[repo.ClaimedPart],
+    gen_name: str,
+    gen_config: dict[str, Any],
+    gen_seed: int,
+    then: Callable[[Any], T],
+) -> tuple[dict[uuid.UUID, float], T]:
+    """One generator call on the claimed parts (of one or several jobs), results written
+    to each part's row; every job in the call gets its share of the seconds. Returns each
+    job's generation progress and what ``then(session)`` returns, called in the same
+    transaction after the writes. The claim is given back if this fails before the
+    results are written."""
+    from collections import Counter
+
+    from worker.pipeline.assemble import mesh_to_ply
+    from worker.pipeline.generate import GENERATORS
+
     # parts that were being generated each time a worker died: never again
-    given_up = {
-        t[0]: {
+    give_up = {
+        (p.job_id, p.index): {
             "status": "failed",
             "mesh_key": None,
             "faces": None,
@@ -374,79 +563,86 @@ def generate_batch(
             "worker was lost each time); the part is given up",
             "seconds": None,
         }
-        for t in todo
-        if attempts.get(t[0], 0) > rt.settings.max_attempts
+        for p in claimed
+        if p.attempts > rt.settings.max_attempts
     }
-    todo = [t for t in todo if t[0] not in given_up]
-    if not todo:
-        if given_up:
-            with rt.db.session() as s:
-                repo.update_parts(s, job_id, given_up)
-        return _batch_result(batch, given_up)
-    clouds = _part_clouds(rt, [(segment, key) for _, segment, key in todo])
-    generator = GENERATORS.cached(gen_name, gen_config)
-    batch_error = ""
-    t0 = time.perf_counter()
+    todo = [p for p in claimed if (p.job_id, p.index) not in give_up]
     try:
-        outcomes = generator.generate(clouds, gen_seed)
-    except Exception as exc:  # a generator that breaks its contract fails the batch's parts
-        log.exception("generator %s raised on job %s batch %s", gen_name, job_id, batch)
-        outcomes = None
-        batch_error = f"generator {gen_name!r} raised {type(exc).__name__}: {exc}"
-    seconds = time.perf_counter() - t0
-    if outcomes is not None and len(outcomes) != len(clouds):
-        batch_error = (
-            f"generator {gen_name!r} returned {len(outcomes)} meshes for {len(clouds)} parts"
-        )
-        outcomes = None
-
-    updates: dict[int, dict[str, Any]] = dict(given_up)
-    good = [
-        (k, o.mesh)
-        for k, o in enumerate(outcomes or [])
-        if o is not None and o.mesh is not None and o.mesh.n_faces > 0
-    ]
-    blobs = put_many(rt.blobs, [(mesh_to_ply(mesh), "application/x-ply") for _, mesh in good])
-    mesh_refs = {k: ref for (k, _), ref in zip(good, blobs, strict=True)}
-    for k, (index, _, _) in enumerate(todo):
-        outcome = outcomes[k] if outcomes is not None else None
-        if k in mesh_refs and outcome is not None and outcome.mesh is not None:
-            ref = mesh_refs[k]
-            updates[index] = {
-                "status": "done",
-                "mesh_key": ref.key,
-                "faces": outcome.mesh.n_faces,
-                "error": None,
-            }
-        else:
-            err = (
-                outcome.error
-                if outcome is not None and outcome.error
-                else "generator returned an empty mesh"
-                if outcome is not None
-                else batch_error
+        updates: dict[tuple[uuid.UUID, int], dict[str, Any]] = dict(give_up)
+        seconds = 0.0
+        blobs: list[BlobRef] = []
+        if todo:
+            clouds = _part_clouds(rt, [(p.segment, p.points_key) for p in todo])
+            generator = GENERATORS.cached(gen_name, gen_config)
+            seeds = [p.seed if p.seed is not None else gen_seed + p.index for p in todo]
+            batch_error = ""
+            t0 = time.perf_counter()
+            with _LeaseRenewal(rt, claim):
+                try:
+                    outcomes = generator.generate(clouds, seeds)
+                except Exception as exc:  # a generator that breaks its contract
+                    log.exception("generator %s raised on claim %s", gen_name, claim)
+                    outcomes = None
+                    batch_error = f"generator {gen_name!r} raised {type(exc).__name__}: {exc}"
+            seconds = time.perf_counter() - t0
+            if outcomes is not None and len(outcomes) != len(clouds):
+                batch_error = (
+                    f"generator {gen_name!r} returned {len(outcomes)} meshes for "
+                    f"{len(clouds)} parts"
+                )
+                outcomes = None
+            good = [
+                (k, o.mesh)
+                for k, o in enumerate(outcomes or [])
+                if o is not None and o.mesh is not None and o.mesh.n_faces > 0
+            ]
+            blobs = put_many(
+                rt.blobs, [(mesh_to_ply(mesh), "application/x-ply") for _, mesh in good]
             )
-            updates[index] = {"status": "failed", "mesh_key": None, "faces": None, "error": err}
-        updates[index]["seconds"] = seconds / len(todo)
-    with rt.db.session() as s:
-        repo.record_blobs(s, blobs)
-        repo.update_parts(s, job_id, updates)
-        progress = repo.generation_progress(s, job_id)
-        repo.add_seconds(
-            s,
-            job_id,
-            stages={Stage.generate: seconds},
-            tasks={"generate": _since(started)},
-            progress=progress,
-        )
-    if on_progress is not None:
-        on_progress(Stage.generate, progress)
-    return _batch_result(batch, updates)
+            mesh_refs = {k: ref for (k, _), ref in zip(good, blobs, strict=True)}
+            for k, p in enumerate(todo):
+                outcome = outcomes[k] if outcomes is not None else None
+                if k in mesh_refs and outcome is not None and outcome.mesh is not None:
+                    update: dict[str, Any] = {
+                        "status": "done",
+                        "mesh_key": mesh_refs[k].key,
+                        "faces": outcome.mesh.n_faces,
+                        "error": None,
+                    }
+                else:
+                    err = (
+                        outcome.error
+                        if outcome is not None and outcome.error
+                        else "generator returned an empty mesh"
+                        if outcome is not None
+                        else batch_error
+                    )
+                    update = {"status": "failed", "mesh_key": None, "faces": None, "error": err}
+                update["seconds"] = seconds / len(todo)
+                updates[(p.job_id, p.index)] = update
+        share = Counter(p.job_id for p in todo)
+        progress: dict[uuid.UUID, float] = {}
+        with rt.db.session() as s:
+            repo.record_blobs(s, blobs)
+            repo.finish_claimed(s, claim, updates)
+            for job in sorted({p.job_id for p in claimed}, key=str):
+                progress[job] = repo.generation_progress(s, job)
+                stages = {Stage.generate.value: seconds * share[job] / len(todo)} if todo else None
+                repo.add_seconds(s, job, stages=stages, progress=progress[job])
+            after = then(s)
+    except BaseException:
+        try:
+            with rt.db.session() as s:
+                repo.release_claim(s, claim)
+        except Exception:  # the lease runs out instead
+            log.warning("could not release claim %s", claim, exc_info=True)
+        raise
+    return progress, after
 
 
 def _batch_result(batch: int, updates: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """The generate task's small result: ``{"batch", "status", "parts"}`` from the part
-    updates it wrote (status done, partial or failed)."""
+    """The generate task's small result: ``{"batch", "status", "parts"}`` from the batch's
+    part rows (status done, partial or failed)."""
     parts = [
         {"index": i, "status": u["status"], "mesh": u["mesh_key"], "error": u["error"]}
         for i, u in updates.items()
@@ -498,6 +694,12 @@ def finalize(
             )
             for p in repo.parts_of(s, job_id)
         ]
+        still_open = [p[0] for p in parts if p[5] in repo.OPEN]
+        if still_open:
+            raise PartsStillOpen(
+                f"job {job_id}: parts {still_open[:8]} are still being generated; "
+                "finalize waits for them"
+            )
         seg_key = job.segmentation_key
         lift_record = job.lift
         refs = repo.blob_refs(s, [p[4] for p in parts if p[4]] + ([seg_key] if seg_key else []))
@@ -603,6 +805,10 @@ def finalize(
         Stage.assemble: t_assemble,
     }
     with rt.db.session() as s:
+        # a second finalizer of this job (redelivered, requeued) waits here, then stops
+        if not repo.lock_unfinished(s, job_id):
+            done = repo.get_job(s, job_id).result
+            return JobResult.model_validate(done) if done else None
         stats = {
             "parts": len(placed),
             "faces": faces_total,

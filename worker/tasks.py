@@ -35,6 +35,7 @@ def transient_errors() -> tuple[type[BaseException], ...]:
     import sqlalchemy.exc
 
     return (
+        service.PartsStillOpen,
         sqlalchemy.exc.OperationalError,
         sqlalchemy.exc.InterfaceError,
         sqlalchemy.exc.TimeoutError,

@@ -59,6 +59,23 @@ def pg_url() -> Iterator[str]:
     admin.dispose()
 
 
+@pytest.fixture
+def own_pg_url(pg_url: str) -> Iterator[str]:
+    """A fresh PostgreSQL database for one test that runs its own workers: the session
+    cluster's GPU worker fills its batches from every job in its database, and reads their
+    points from its own blob store, so a test with its own blobs needs its own database."""
+    from sqlalchemy import create_engine, text
+
+    name = f"meshrag_it_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    yield PG_ADMIN.rsplit("/", 1)[0] + f"/{name}"
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
 @pytest.fixture(scope="session")
 def redis_url() -> str:
     ok, why = _redis_up()

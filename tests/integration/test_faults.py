@@ -98,16 +98,17 @@ class Proxy:
 
 
 @pytest.fixture
-def proxy(pg_url: str) -> Iterator[Proxy]:
-    parts = urlsplit(pg_url.replace("postgresql+psycopg", "postgresql"))
+def proxy(own_pg_url: str) -> Iterator[Proxy]:
+    parts = urlsplit(own_pg_url.replace("postgresql+psycopg", "postgresql"))
     p = Proxy((parts.hostname or "127.0.0.1", parts.port or 5432))
     yield p
     p.close()
 
 
 def test_postgres_down_for_10_s_during_finalize_the_job_retries_and_succeeds(
-    pg_url: str, redis_url: str, proxy: Proxy, tmp_path: Path, chair_ply: Path
+    own_pg_url: str, redis_url: str, proxy: Proxy, tmp_path: Path, chair_ply: Path
 ) -> None:
+    pg_url = own_pg_url
     import redis
 
     broker = f"{REDIS}/14"  # not the session cluster's database: its workers must not help
@@ -212,7 +213,7 @@ def _redis_server(port: int, tmp: Path) -> subprocess.Popen[bytes]:
 
 
 def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
-    pg_url: str, tmp_path: Path, chair_ply: Path
+    own_pg_url: str, tmp_path: Path, chair_ply: Path
 ) -> None:
     """A private redis-server (it keeps nothing on disk) is killed and restarted while
     jobs stream in: queued messages and chord state are lost with it. Every job still ends
@@ -230,7 +231,7 @@ def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
         {
             "MESHRAG_HOME": str(tmp_path / "home"),
             "MESHRAG_BLOB_URL": str(tmp_path / "blobs"),
-            "MESHRAG_DATABASE_URL": pg_url,
+            "MESHRAG_DATABASE_URL": own_pg_url,
             "MESHRAG_BROKER_URL": broker,
             "MESHRAG_RESULT_BACKEND": broker,
             "MESHRAG_STALE_AFTER_S": "6",

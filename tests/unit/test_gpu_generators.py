@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,9 @@ Script = Callable[[int, np.ndarray], list[int]]
 class ScriptedNetwork:
     """Stand-in network: row ``i`` (counted over all calls) is ``script(i, its input)``."""
 
-    def __init__(self, script: Script, fail: Callable[[int, int], bool] | None = None) -> None:
+    def __init__(
+        self, script: Script, fail: Callable[[int, list[int]], bool] | None = None
+    ) -> None:
         self.script = script
         self.fail = fail
         self.calls: list[dict[str, Any]] = []
@@ -65,10 +67,12 @@ class ScriptedNetwork:
         temperature: float,
         top_k: int,
         top_p: float,
-        seed: int,
+        seeds: Sequence[int],
     ) -> torch.Tensor:
-        self.calls.append({"shape": tuple(points.shape), "dtype": points.dtype, "seed": seed})
-        if self.fail is not None and self.fail(points.shape[0], seed):
+        self.calls.append(
+            {"shape": tuple(points.shape), "dtype": points.dtype, "seeds": list(seeds)}
+        )
+        if self.fail is not None and self.fail(points.shape[0], list(seeds)):
             raise RuntimeError("CUDA out of memory (simulated)")
         rows = []
         for p in points.numpy():
@@ -230,28 +234,29 @@ def test_parts_the_model_cannot_take_are_rejected(part: PointCloud, message: str
 @pytest.mark.parametrize("name", ["meshanything_v2", "bpt"])
 def test_parts_of_different_sizes_go_through_one_network_call(name: str) -> None:
     generator, network = make(name, GENERATOR_CLASSES[name][2])
-    outcomes = generator.generate(PARTS, seed=7)
+    outcomes = generator.generate(PARTS, seeds=[7, 3, 9])
     count = generator.points_per_part
     assert [c["shape"] for c in network.calls] == [(3, count, 6)]
-    assert network.calls[0]["dtype"] == torch.float32 and network.calls[0]["seed"] == 7
+    assert network.calls[0]["dtype"] == torch.float32 and network.calls[0]["seeds"] == [7, 3, 9]
     assert all(o.ok for o in outcomes)
 
 
 def test_batch_size_splits_network_calls() -> None:
     generator, network = make("meshanything_v2", ma_box, batch_size=2)
-    outcomes = generator.generate(PARTS, seed=0)
+    outcomes = generator.generate(PARTS, seeds=[0, 1, 2])
     assert [c["shape"][0] for c in network.calls] == [2, 1]
-    assert [c["seed"] for c in network.calls] == [0, 2]
+    assert [c["seeds"] for c in network.calls] == [[0, 1], [2]]
     assert all(o.ok for o in outcomes)
 
 
 def test_a_failing_batch_is_retried_part_by_part() -> None:
     cls, config_cls, script = GENERATOR_CLASSES["bpt"]
-    # the whole batch "runs out of memory", and so does part 1 on its own (seed 10 + 1)
-    network = ScriptedNetwork(script, fail=lambda rows, seed: rows > 1 or seed == 11)
+    # the whole batch "runs out of memory", and so does part 1 on its own (seed 11)
+    network = ScriptedNetwork(script, fail=lambda rows, seeds: rows > 1 or seeds == [11])
     generator = cls(config_cls(device="cpu", weights=None), network=network)
-    outcomes = generator.generate(PARTS, seed=10)
+    outcomes = generator.generate(PARTS, seeds=[10, 11, 12])
     assert [c["shape"][0] for c in network.calls] == [3, 1, 1, 1]
+    assert [c["seeds"] for c in network.calls] == [[10, 11, 12], [10], [11], [12]]
     assert [o.ok for o in outcomes] == [True, False, True]
     assert outcomes[1].error is not None and "out of memory" in outcomes[1].error
 
@@ -268,7 +273,7 @@ TRIANGLE = np.array([[[0, 0, 0], [64, 0, 0], [0, 64, 0]]])
 def test_tokens_after_eos_are_ignored(name: str, row: list[int]) -> None:
     garbage = [5, 5, 5, 9999, -7]
     generator, _ = make(name, fixed([row + garbage, row]))
-    first, second = generator.generate(PARTS[:2], seed=0)
+    first, second = generator.generate(PARTS[:2], seeds=[0, 1])
     np.testing.assert_array_equal(mesh_of(first).vertices, mesh_of(second).vertices)
     assert mesh_of(first).n_faces == 1 and mesh_of(first).meta["tokens"] == len(row) - 1 - (
         name == "meshanything_v2"
@@ -278,7 +283,7 @@ def test_tokens_after_eos_are_ignored(name: str, row: list[int]) -> None:
 @pytest.mark.parametrize(("name", "encode"), [("meshanything_v2", ma_row), ("bpt", bpt_row)])
 def test_missing_eos_fails_only_that_row(name: str, encode: Callable[..., list[int]]) -> None:
     generator, _ = make(name, fixed([encode(TRIANGLE), encode(TRIANGLE, eos=False)]))
-    good, cut = generator.generate(PARTS[:2], seed=0)
+    good, cut = generator.generate(PARTS[:2], seeds=[0, 1])
     assert good.ok
     assert cut.mesh is None and cut.error is not None and "no end-of-sequence" in cut.error
 
@@ -286,7 +291,7 @@ def test_missing_eos_fails_only_that_row(name: str, encode: Callable[..., list[i
 def test_eos_beyond_max_new_tokens_is_a_cut_off_mesh() -> None:
     row = ma_row(np.repeat(TRIANGLE, 3, axis=0))  # 1 + 29 + 1 tokens
     generator, _ = make("meshanything_v2", fixed([row, row]), max_new_tokens=16)
-    outcomes = generator.generate(PARTS[:2], seed=0)
+    outcomes = generator.generate(PARTS[:2], seeds=[0, 1])
     assert all(
         o.error is not None and "no end-of-sequence token within 16 tokens" in o.error
         for o in outcomes
@@ -306,7 +311,7 @@ def test_each_row_fails_alone() -> None:
     nan_part = PointCloud(np.full((10, 3), np.nan), np.ones((10, 3)))
     parts = [PARTS[0]] * 3 + [nan_part] + [PARTS[1]] * 3
     generator, network = make("meshanything_v2", fixed(rows))
-    outcomes = generator.generate(parts, seed=0)
+    outcomes = generator.generate(parts, seeds=range(len(parts)))
     assert [c["shape"][0] for c in network.calls] == [6]  # the NaN part never reaches it
     assert [o.ok for o in outcomes] == [True, False, False, False, False, False, True]
     errors = [o.error or "" for o in outcomes]
@@ -355,7 +360,7 @@ def test_meshanything_decodes_a_hand_built_sequence_to_exact_triangles() -> None
     a, b, c, d = (0, 0, 0), (64, 0, 0), (0, 64, 0), (64, 64, 127)
     row = [meshanything.BOS, *coords(a, b, c, d), meshanything.EOS]
     generator, _ = make("meshanything_v2", fixed([row]))
-    mesh = mesh_of(generator.generate([PARTS[0]], seed=0)[0])
+    mesh = mesh_of(generator.generate([PARTS[0]], seeds=[0])[0])
     # unit frame = 2 * (k/128 - 0.5)
     triangles = {tuple(map(tuple, np.round(mesh.vertices[f], 9))) for f in mesh.faces}
     unit = {p: tuple(2 * (np.array(p) / 128 - 0.5)) for p in (a, b, c, d)}
@@ -394,7 +399,7 @@ def test_bpt_tokens_decode_to_fans_around_patch_centres() -> None:
 
 def test_bpt_decodes_a_hand_built_sequence_to_exact_triangles() -> None:
     generator, _ = make("bpt", fixed([[292, 512, 356, 512, 300, 512, bpt.EOS]]))
-    mesh = mesh_of(generator.generate([PARTS[0]], seed=0)[0])
+    mesh = mesh_of(generator.generate([PARTS[0]], seeds=[0])[0])
     cells = np.array([(64, 64, 64), (80, 64, 64), (64, 80, 64)])
     expected = ((cells + 0.5) / 128 * 2 - 1) / 0.95
     np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(expected, axis=0))
@@ -415,7 +420,7 @@ def test_face_budget_keeps_the_first_faces(name: str, encode: Callable[..., list
     zigzag = np.array([[2 * i, 4 * (i % 2), 3 * (i % 3)] for i in range(14)])
     strip = np.stack([zigzag[:-2], zigzag[1:-1], zigzag[2:]], axis=1)  # 12 faces
     generator, _ = make(name, fixed([encode(strip)]), face_budget=5)
-    mesh = mesh_of(generator.generate([PARTS[0]], seed=0)[0])
+    mesh = mesh_of(generator.generate([PARTS[0]], seeds=[0])[0])
     assert mesh.n_faces == 5 and mesh.meta["faces_truncated"] == 7
     assert len(mesh.vertices) == 7  # the first five faces of the strip use seven vertices
 
@@ -427,7 +432,7 @@ def test_face_budget_keeps_the_first_faces(name: str, encode: Callable[..., list
 def test_a_known_mesh_maps_back_to_the_world_up_to_quantization(name: str) -> None:
     generator, _ = make(name, GENERATOR_CLASSES[name][2])
     parts = PARTS[:2]  # fewer points than either model takes: the box is the part's box
-    for part, outcome in zip(parts, generator.generate(parts, seed=0), strict=True):
+    for part, outcome in zip(parts, generator.generate(parts, seeds=[0, 1]), strict=True):
         mesh = mesh_of(outcome)
         world = to_world(mesh)
         lo, hi = part.points.min(axis=0), part.points.max(axis=0)
@@ -475,10 +480,74 @@ def test_cached_generation_matches_teacher_forcing(name: str) -> None:
         logits = network(points, tokens[:, :-1])
     assert logits.shape == (3, 12, network.architecture.vocab_size)
     torch.testing.assert_close(logits.argmax(dim=-1), tokens)
-    again = network.generate(points, max_new_tokens=12, temperature=1.0, top_k=20, seed=5)
-    torch.testing.assert_close(
-        again, network.generate(points, max_new_tokens=12, temperature=1.0, top_k=20, seed=5)
-    )
+
+    def sample() -> torch.Tensor:
+        return network.generate(
+            points, max_new_tokens=12, temperature=1.0, top_k=20, seeds=[5, 6, 7]
+        )
+
+    torch.testing.assert_close(sample(), sample())
+
+
+class RecordingNetwork:
+    """Passes calls on to a network and keeps every row it returned, without its tail."""
+
+    def __init__(self, network: CloudToTokens) -> None:
+        self.network = network
+        self.rows: list[list[int]] = []
+
+    def generate(self, points: torch.Tensor, **options: Any) -> torch.Tensor:
+        tokens = self.network.generate(points, **options)
+        self.rows += [[t for t in row if t != AFTER_END] for row in tokens.tolist()]
+        return tokens
+
+
+def ends_early(name: str) -> CloudToTokens:
+    """A tiny network whose sampled rows (top-k 50) end after a few tokens, not all alike."""
+    network = tiny(name)
+    with torch.no_grad():
+        network.head.bias[bpt.EOS if name == "bpt" else meshanything.EOS] = 2.0
+    return network
+
+
+def test_a_sampled_row_does_not_depend_on_the_rows_batched_with_it() -> None:
+    network = ends_early("bpt")
+    points = torch.from_numpy(np.stack([model_input(p, 256, 0.95, 0)[0] for p in PARTS]))
+
+    def sample(rows: torch.Tensor, seeds: list[int]) -> list[list[int]]:
+        tokens = network.generate(rows, max_new_tokens=40, temperature=1.0, top_k=50, seeds=seeds)
+        return [[t for t in row if t != AFTER_END] for row in tokens.tolist()]
+
+    (alone,) = sample(points[1:2], [11])
+    batched = sample(points, [3, 11, 4])
+    assert batched[1] == alone
+    assert len({len(row) for row in batched}) > 1  # rows ended at different steps
+    assert sample(points[[2, 0, 1]], [4, 3, 11])[2] == alone  # nor on its position
+    assert sample(points[1:2], [12])[0] != alone
+    with pytest.raises(ValueError, match="2 seeds for a batch of 3 rows"):
+        network.generate(points, max_new_tokens=4, seeds=[1, 2])
+
+
+def test_a_part_gets_the_same_tokens_and_mesh_alone_and_in_a_batch() -> None:
+    network = RecordingNetwork(ends_early("bpt"))
+    config = BptConfig(device="cpu", weights=None, temperature=1.0, top_k=50, max_new_tokens=60)
+    generator = bpt.BptGenerator(config, network=network)
+    (alone,) = generator.generate([PARTS[1]], seeds=[11])
+    batched = generator.generate(PARTS, seeds=[3, 11, 4])
+    assert network.rows[0] == network.rows[2]
+    mesh, same = mesh_of(alone), mesh_of(batched[1])
+    np.testing.assert_array_equal(mesh.vertices, same.vertices)
+    np.testing.assert_array_equal(mesh.faces, same.faces)
+    assert mesh.meta == same.meta
+    generator.generate([PARTS[1]], seeds=[12])
+    assert network.rows[-1] != network.rows[0]
+
+
+def test_the_generator_wants_one_seed_per_part() -> None:
+    generator, network = make("bpt", bpt_box)
+    with pytest.raises(ValueError, match="2 seeds for a batch of 3 parts"):
+        generator.generate(PARTS, seeds=[0, 1])
+    assert network.calls == []
 
 
 def test_generation_stops_rows_at_eos_and_marks_nonfinite_rows() -> None:
@@ -517,7 +586,7 @@ def test_registry_builds_from_a_saved_checkpoint(name: str, tmp_path: Path) -> N
         assert isinstance(loaded, CloudToTokens)
         for key, value in network.state_dict().items():
             torch.testing.assert_close(loaded.state_dict()[key], value)
-        outcomes = generator.generate(PARTS[:2], seed=0)
+        outcomes = generator.generate(PARTS[:2], seeds=[0, 1])
         assert len(outcomes) == 2 and all(o.ok or o.error for o in outcomes)
 
 

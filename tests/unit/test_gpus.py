@@ -98,7 +98,7 @@ def test_the_standin_generator_sleeps_once_per_call_and_returns_boxes() -> None:
         PointCloud(np.random.default_rng(i).normal(size=(50, 3)) * [1, 2, 3]) for i in range(3)
     ]
     t0 = time.perf_counter()
-    out = gen.generate(parts, 0)
+    out = gen.generate(parts, [0, 1, 2])
     took = time.perf_counter() - t0
     assert 0.2 <= took < 0.6  # one sleep for the batch, not one per part
     assert [o.mesh.n_faces for o in out if o.mesh] == [12, 12, 12]

@@ -1,4 +1,5 @@
-"""The hull generator: budgeted, closed, convex meshes in the normalized frame."""
+"""The hull generator: budgeted, closed, convex meshes in the normalized frame; one seed per
+part (``each_part``, the loop every CPU generator shares)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,11 @@ import pytest
 import trimesh
 
 from schemas.errors import InvalidRequest
-from worker.pipeline.generate import GENERATORS, HullConfig, PartOutcome
+from worker.pipeline.generate import GENERATORS, HullConfig, PartOutcome, each_part, hull
 from worker.pipeline.generate.hull import HullGenerator, fit_box, normalize
+from worker.pipeline.run import generate_parts
 from worker.pipeline.samples import box_union_surface, sample_surface
+from worker.pipeline.stages import PartCloud
 from worker.pipeline.types import MeshData, PointCloud
 
 
@@ -59,7 +62,7 @@ def _canonical(mesh: MeshData) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("budget", [100, 800])
 def test_dense_sphere_respects_the_face_budget(budget: int) -> None:
-    outcome = HullGenerator(HullConfig(face_budget=budget)).generate([_sphere(6000)], seed=0)[0]
+    outcome = HullGenerator(HullConfig(face_budget=budget)).generate([_sphere(6000)], seeds=[0])[0]
     mesh = _trimesh(outcome)
     assert 0 < len(mesh.faces) <= budget
     assert len(mesh.faces) >= budget // 2, "the budget is used, not thrown away"
@@ -75,7 +78,7 @@ def test_dense_sphere_respects_the_face_budget(budget: int) -> None:
     "cloud", [_blob(3000), _box_cloud(), _sphere(500)], ids=["blob", "box", "sphere"]
 )
 def test_output_is_closed_convex_and_inside_the_unit_cube(cloud: PointCloud) -> None:
-    outcome = HullGenerator(HullConfig()).generate([cloud], seed=0)[0]
+    outcome = HullGenerator(HullConfig()).generate([cloud], seeds=[0])[0]
     mesh = _trimesh(outcome)
     _assert_closed_convex(mesh)
     assert len(mesh.faces) <= HullConfig().face_budget
@@ -88,7 +91,9 @@ def test_output_is_closed_convex_and_inside_the_unit_cube(cloud: PointCloud) -> 
 
 def test_one_bad_part_does_not_spoil_the_batch() -> None:
     two_points = PointCloud(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]))
-    outcomes = HullGenerator(HullConfig()).generate([_blob(500), two_points, _blob(800, 1)], 0)
+    outcomes = HullGenerator(HullConfig()).generate(
+        [_blob(500), two_points, _blob(800, 1)], [0, 1, 2]
+    )
     assert [o.ok for o in outcomes] == [True, False, True]
     assert outcomes[1].mesh is None and outcomes[1].error
     assert "2 distinct point" in outcomes[1].error
@@ -105,7 +110,7 @@ def test_one_bad_part_does_not_spoil_the_batch() -> None:
     ids=["empty", "coincident", "collinear", "nan"],
 )
 def test_impossible_parts_become_errors(points: np.ndarray) -> None:
-    (outcome,) = HullGenerator(HullConfig()).generate([PointCloud(points)], seed=0)
+    (outcome,) = HullGenerator(HullConfig()).generate([PointCloud(points)], seeds=[0])
     assert not outcome.ok and outcome.error
 
 
@@ -114,7 +119,7 @@ def test_flat_and_three_point_parts_get_a_thickness() -> None:
     rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     flat = np.c_[rng.random((200, 2)), np.zeros(200)] @ rotation.T
     for points in (flat, flat[:3], np.c_[rng.random((50, 2)), np.zeros(50)]):
-        (outcome,) = HullGenerator(HullConfig()).generate([PointCloud(points)], seed=0)
+        (outcome,) = HullGenerator(HullConfig()).generate([PointCloud(points)], seeds=[0])
         mesh = _trimesh(outcome)
         _assert_closed_convex(mesh)
         assert outcome.mesh is not None and outcome.mesh.meta["thickened"] == 1.0
@@ -122,7 +127,7 @@ def test_flat_and_three_point_parts_get_a_thickness() -> None:
 
 
 def test_smallest_budget_gives_a_tetrahedron() -> None:
-    (outcome,) = HullGenerator(HullConfig(face_budget=4)).generate([_sphere(2000)], seed=0)
+    (outcome,) = HullGenerator(HullConfig(face_budget=4)).generate([_sphere(2000)], seeds=[0])
     mesh = _trimesh(outcome)
     assert len(mesh.faces) == 4
     _assert_closed_convex(mesh)
@@ -131,13 +136,67 @@ def test_smallest_budget_gives_a_tetrahedron() -> None:
 def test_normalization_removes_scale_and_shift() -> None:
     part = _blob(400, seed=5)
     moved = PointCloud(part.points * 10.0 + np.array([100.0, -50.0, 7.0]))
-    a, b = HullGenerator(HullConfig()).generate([part, moved], seed=0)
+    a, b = HullGenerator(HullConfig()).generate([part, moved], seeds=[0, 0])
     assert a.mesh is not None and b.mesh is not None
     va, fa = _canonical(a.mesh)
     vb, fb = _canonical(b.mesh)
     np.testing.assert_array_equal(fa, fb)
     np.testing.assert_allclose(va, vb, atol=1e-9, rtol=0.0)
     assert b.mesh.meta["scale"] == pytest.approx(10.0 * a.mesh.meta["scale"])
+
+
+def test_each_part_gives_part_i_seeds_i_and_wants_one_seed_per_part() -> None:
+    parts = [_blob(10), _blob(20), _blob(30)]
+    seen: list[tuple[int, int]] = []
+
+    def make(part: PointCloud, seed: int) -> MeshData:
+        seen.append((len(part), seed))
+        if seed == 2:
+            raise RuntimeError("no mesh for this one")
+        return MeshData(np.eye(3), np.array([[0, 1, 2]]))
+
+    outcomes = each_part(parts, [7, 2, 5], make)
+    assert seen == [(10, 7), (20, 2), (30, 5)]
+    assert [o.ok for o in outcomes] == [True, False, True]
+    assert outcomes[1].error == "RuntimeError: no mesh for this one"
+    for seeds in ([7, 2], [7, 2, 5, 1]):
+        with pytest.raises(ValueError, match=f"{len(seeds)} seeds for a batch of 3 parts"):
+            each_part(parts, seeds, make)
+        with pytest.raises(ValueError, match=f"{len(seeds)} seeds for a batch of 3 parts"):
+            HullGenerator(HullConfig()).generate(parts, seeds)
+    assert len(seen) == 3  # refused before any part ran
+
+
+def test_a_part_gets_the_same_hull_alone_and_in_a_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Only the farthest-point fallback of the decimation draws on the seed: force it.
+    monkeypatch.setattr(hull, "_decimate", lambda *_: None)
+    generator = HullGenerator(HullConfig(face_budget=50))
+    part = _sphere(2000)
+    (alone,) = generator.generate([part], [5])
+    batched = generator.generate([_blob(500), part, _sphere(800, seed=1)], [0, 5, 1])
+    assert alone.mesh is not None and batched[1].mesh is not None
+    np.testing.assert_array_equal(alone.mesh.vertices, batched[1].mesh.vertices)
+    np.testing.assert_array_equal(alone.mesh.faces, batched[1].mesh.faces)
+    (other,) = generator.generate([part], [6])
+    assert other.mesh is not None
+    assert not np.array_equal(other.mesh.vertices, alone.mesh.vertices)  # the seed matters
+
+
+def test_the_pipeline_seeds_parts_by_their_index_not_their_batch(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(hull, "_decimate", lambda *_: None)  # the seeded path, as above
+    parts = [PartCloud(k, _sphere(1000, seed=k)) for k in range(3)]
+    config = {"face_budget": 50}
+    one_batch, _, calls = generate_parts(parts, "hull", config, batch_size=8, seed=3)
+    one_each, _, calls_each = generate_parts(parts, "hull", config, batch_size=1, seed=3)
+    assert (calls, calls_each) == (1, 3)
+    for a, b in zip(one_batch, one_each, strict=True):
+        assert a is not None and b is not None
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+    third = HullGenerator(HullConfig(**config)).generate([parts[2].cloud], [3 + 2])[0].mesh
+    assert third is not None and one_batch[2] is not None
+    np.testing.assert_array_equal(third.vertices, one_batch[2].vertices)  # part 2: seed 3 + 2
 
 
 def test_normalize_convention() -> None:
@@ -161,7 +220,7 @@ def test_registry_builds_with_config() -> None:
     built = spec.build({"face_budget": 50})
     assert isinstance(built, HullGenerator)
     assert built.config.face_budget == 50
-    (outcome,) = built.generate([_sphere(3000)], seed=0)
+    (outcome,) = built.generate([_sphere(3000)], seeds=[0])
     assert outcome.mesh is not None and outcome.mesh.n_faces <= 50
     with pytest.raises(InvalidRequest):
         spec.build({"face_budget": 2})

@@ -64,8 +64,8 @@ def _cd(mesh: MeshData, cloud: PointCloud) -> float:
 
 def test_surface_follows_a_non_convex_part_better_than_the_hull() -> None:
     cloud = _cloud(_u_shape())
-    surface = GENERATORS.get("surface").build({}).generate([cloud], 0)[0]
-    hull = GENERATORS.get("hull").build({}).generate([cloud], 0)[0]
+    surface = GENERATORS.get("surface").build({}).generate([cloud], [0])[0]
+    hull = GENERATORS.get("hull").build({}).generate([cloud], [0])[0]
     assert surface.mesh is not None and hull.mesh is not None
     assert surface.mesh.meta["poisson"] == 1.0
     assert surface.mesh.n_faces <= 800
@@ -74,14 +74,14 @@ def test_surface_follows_a_non_convex_part_better_than_the_hull() -> None:
 
 
 def test_surface_respects_a_small_budget() -> None:
-    out = GENERATORS.get("surface").build({"face_budget": 100}).generate([_cloud(_u_shape())], 0)
+    out = GENERATORS.get("surface").build({"face_budget": 100}).generate([_cloud(_u_shape())], [0])
     assert out[0].mesh is not None and out[0].mesh.n_faces <= 100
 
 
 def test_surface_without_normals_is_that_parts_error_only() -> None:
     good = _cloud(_u_shape())
     bare = PointCloud(good.points)
-    out = GENERATORS.get("surface").build({}).generate([good, bare, good], 0)
+    out = GENERATORS.get("surface").build({}).generate([good, bare, good], [0, 1, 2])
     assert [o.ok for o in out] == [True, False, True]
     assert out[1].error is not None and "normals" in out[1].error
 
@@ -89,18 +89,18 @@ def test_surface_without_normals_is_that_parts_error_only() -> None:
 def test_auto_takes_the_hull_for_a_box_and_the_wrap_for_a_u() -> None:
     box = _cloud(trimesh.creation.box(extents=(1.0, 0.5, 0.3)))
     u = _cloud(_u_shape())
-    out = GENERATORS.get("auto").build({}).generate([box, u], 0)
+    out = GENERATORS.get("auto").build({}).generate([box, u], [0, 1])
     assert out[0].mesh is not None and out[1].mesh is not None
     assert "wrapped" not in out[0].mesh.meta  # the hull generator's mesh
     assert out[1].mesh.meta.get("wrapped") == 1.0
-    surface = GENERATORS.get("auto").build({"concave": "surface"}).generate([u], 0)[0]
+    surface = GENERATORS.get("auto").build({"concave": "surface"}).generate([u], [0])[0]
     assert surface.mesh is not None and surface.mesh.meta.get("poisson") == 1.0
 
 
 def test_wrap_follows_a_curved_part_better_than_the_hull() -> None:
     cloud = _cloud(_curved_panel())
-    wrap = GENERATORS.get("wrap").build({}).generate([cloud], 0)[0]
-    hull = GENERATORS.get("hull").build({}).generate([cloud], 0)[0]
+    wrap = GENERATORS.get("wrap").build({}).generate([cloud], [0])[0]
+    hull = GENERATORS.get("hull").build({}).generate([cloud], [0])[0]
     assert wrap.mesh is not None and hull.mesh is not None
     assert wrap.mesh.n_faces <= 200  # its default budget
     assert np.abs(wrap.mesh.vertices).max() <= 1.0
@@ -113,7 +113,7 @@ def test_wrap_follows_a_curved_part_better_than_the_hull() -> None:
 
 def test_wrap_leaves_a_convex_part_close_to_its_hull() -> None:
     cloud = _cloud(trimesh.creation.icosphere(subdivisions=3))
-    wrap = GENERATORS.get("wrap").build({"face_budget": 400}).generate([cloud], 0)[0]
+    wrap = GENERATORS.get("wrap").build({"face_budget": 400}).generate([cloud], [0])[0]
     assert wrap.mesh is not None and wrap.mesh.n_faces <= 400
     radius = np.linalg.norm(wrap.mesh.vertices, axis=1)
     assert radius.min() > 0.9 and radius.max() <= np.sqrt(3.0)
@@ -122,13 +122,13 @@ def test_wrap_leaves_a_convex_part_close_to_its_hull() -> None:
 def test_wrap_budget_and_bad_parts() -> None:
     good = _cloud(_curved_panel())
     line = PointCloud(np.outer(np.linspace(0, 1, 50), [1.0, 2.0, 3.0]))
-    out = GENERATORS.get("wrap").build({"face_budget": 60}).generate([good, line, good], 0)
+    out = GENERATORS.get("wrap").build({"face_budget": 60}).generate([good, line, good], [0, 1, 2])
     assert [o.ok for o in out] == [True, False, True]
     assert out[0].mesh is not None and out[0].mesh.n_faces <= 60
     assert out[1].error is not None and "collinear" in out[1].error
     # no normals: the tangent planes come from PCA of each neighbourhood instead
-    bare = GENERATORS.get("wrap").build({}).generate([PointCloud(good.points)], 0)[0]
-    hull = GENERATORS.get("hull").build({}).generate([good], 0)[0]
+    bare = GENERATORS.get("wrap").build({}).generate([PointCloud(good.points)], [0])[0]
+    hull = GENERATORS.get("hull").build({}).generate([good], [0])[0]
     assert bare.mesh is not None and hull.mesh is not None
     assert _cd(bare.mesh, good) < 0.5 * _cd(hull.mesh, good)
 

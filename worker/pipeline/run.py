@@ -55,7 +55,12 @@ def generate_parts(
     batch_size: int,
     seed: int,
 ) -> tuple[list[MeshData | None], list[str | None], int]:
-    """One generator call per batch: (meshes, errors, number of calls)."""
+    """One generator call per batch: (meshes, errors, number of calls).
+
+    Part k gets the seed ``seed + k``, k its index among ``parts`` (not its position in a
+    batch), as in the service, so its mesh does not depend on ``batch_size`` (see
+    :class:`~worker.pipeline.generate.Generator` for the one exception).
+    """
     from worker.pipeline.generate import GENERATORS
 
     gen = GENERATORS.get(generator).build(config)
@@ -63,7 +68,7 @@ def generate_parts(
     errors: list[str | None] = [None] * len(parts)
     batches = make_batches(len(parts), batch_size)
     for members in batches:
-        outcomes = gen.generate([parts[i].cloud for i in members], seed)
+        outcomes = gen.generate([parts[i].cloud for i in members], [seed + i for i in members])
         for i, outcome in zip(members, outcomes, strict=True):
             meshes[i], errors[i] = outcome.mesh, outcome.error
     return meshes, errors, len(batches)

@@ -196,6 +196,21 @@ def mug(seed: int = 0) -> MeshData:
 SAMPLES: dict[str, Callable[[int], MeshData]] = {"chair": chair, "table": table, "mug": mug}
 
 
+def separated_spheres(seed: int = 0, count: int = 3, points: int = 400) -> PointCloud:
+    """``count`` spheres of ``points`` points each (with normals), far apart: a prompt
+    whose parts are known (the ``convex`` segmenter finds each sphere), for queue tests and
+    benchmarks. The seed varies the radii and one centre. Returns points (count·points, 3)."""
+    rng = np.random.default_rng(seed)
+    centres = [(3.0 * (i % 2), 3.0 * (i // 2), 0.2 * seed * (i == count - 1)) for i in range(count)]
+    blobs, normals = [], []
+    for centre in centres:
+        p = rng.normal(size=(points, 3))
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+        blobs.append(p * (0.5 + 0.05 * seed) + np.asarray(centre))
+        normals.append(p)
+    return PointCloud(np.concatenate(blobs), np.concatenate(normals))
+
+
 def sample_surface(mesh: MeshData, n: int, seed: int) -> PointCloud:
     """Area-weighted uniform samples on a triangle mesh, with the sampled faces' normals.
 

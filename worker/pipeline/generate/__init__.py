@@ -8,7 +8,7 @@ frame. Placing the mesh back is retrieval's job (:mod:`worker.pipeline.retrieve`
 from __future__ import annotations
 
 import pathlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -30,26 +30,42 @@ class PartOutcome:
         return self.mesh is not None
 
 
+def check_seeds(batch: Sequence[object], seeds: Sequence[int]) -> None:
+    """Raise ValueError unless there is exactly one seed per part of ``batch``."""
+    if len(seeds) != len(batch):
+        raise ValueError(
+            f"{len(seeds)} seeds for a batch of {len(batch)} parts: need one seed per part"
+        )
+
+
 def each_part(
-    batch: list[PointCloud], seed: int, make: Callable[[PointCloud, int], MeshData]
+    batch: list[PointCloud], seeds: Sequence[int], make: Callable[[PointCloud, int], MeshData]
 ) -> list[PartOutcome]:
-    """``make(part, seed + index)`` for every part of a CPU generator's batch, in order.
+    """``make(batch[i], seeds[i])`` for every part of a CPU generator's batch, in order.
 
     One bad part never spoils the batch: whatever qhull, open3d or numpy raise for it
-    becomes that part's ``error``, and the loop goes on.
+    becomes that part's ``error``, and the loop goes on. Raises ValueError (before any part
+    runs) unless ``len(seeds) == len(batch)``.
     """
+    check_seeds(batch, seeds)
     outcomes = []
-    for index, part in enumerate(batch):
+    for part, seed in zip(batch, seeds, strict=True):
         try:
-            outcomes.append(PartOutcome(mesh=make(part, seed + index)))
+            outcomes.append(PartOutcome(mesh=make(part, seed)))
         except Exception as exc:
             outcomes.append(PartOutcome(mesh=None, error=f"{type(exc).__name__}: {exc}"))
     return outcomes
 
 
 class Generator(Protocol):
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        """One outcome per input part, same order; never raises for one bad part."""
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
+        """One outcome per input part, same order; never raises for one bad part.
+
+        ``seeds[i]`` is part i's own seed (``len(seeds) == len(batch)``, else ValueError),
+        so a part's mesh does not depend on which other parts share its batch: the service
+        batches parts of several jobs together. Upstream GPU adapters that sample from
+        torch's global generator are the documented exception (see ``bpt``/``meshanything``).
+        """
         ...
 
 

@@ -32,7 +32,7 @@ import trimesh
 from torch import nn
 
 from schemas.errors import ErrorCode, MeshragError
-from worker.pipeline.generate import AutoregressiveConfig, PartOutcome
+from worker.pipeline.generate import AutoregressiveConfig, PartOutcome, check_seeds
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
 #: Token a network emits for a row whose logits stopped being finite (NaN/inf).
@@ -388,13 +388,25 @@ def next_tokens(
     temperature: float,
     top_k: int,
     top_p: float,
-    generator: torch.Generator | None,
+    generators: Sequence[torch.Generator] | None,
 ) -> torch.Tensor:
-    """logits : (b,v) float -> (b,) long: argmax when temperature is 0, else a sample."""
+    """logits : (b,v) float -> (b,) long: argmax when temperature is 0, else a sample.
+
+    With ``generators`` (one per row), row i is drawn from ``generators[i]`` alone, so its
+    token does not depend on the other rows; with None, all rows from torch's global one.
+    """
     if temperature <= 0.0:
         return logits.argmax(dim=-1)
     probs = torch.softmax(filter_logits(logits / temperature, top_k, top_p), dim=-1)
-    return torch.multinomial(probs, 1, generator=generator).squeeze(1)
+    if generators is None:
+        return torch.multinomial(probs, 1).squeeze(1)
+    if len(generators) != len(probs):
+        raise ValueError(f"{len(generators)} generators for {len(probs)} rows of logits")
+    # One draw per row: a batched multinomial would share one stream across the rows.
+    picks = [
+        torch.multinomial(row, 1, generator=g) for row, g in zip(probs, generators, strict=True)
+    ]
+    return torch.cat(picks)
 
 
 class CloudToTokens(nn.Module):
@@ -464,15 +476,27 @@ class CloudToTokens(nn.Module):
         temperature: float = 0.0,
         top_k: int = 0,
         top_p: float = 1.0,
-        seed: int = 0,
+        seeds: Sequence[int] | None = None,
     ) -> torch.Tensor:
-        """points : (b,n,6) -> (b,t) long, t <= min(max_new_tokens, token_capacity)."""
+        """points : (b,n,6) -> (b,t) long, t <= min(max_new_tokens, token_capacity).
+
+        seeds : (b,) int, one per row (None: 0 for every row). Each row samples from its
+        own ``torch.Generator`` seeded with its seed, so a row's tokens are the same alone
+        or batched with any other rows (up to the float rounding of batched kernels).
+        """
         arch = self.architecture
+        batch = points.shape[0]
+        seeds = [0] * batch if seeds is None else list(seeds)
+        if len(seeds) != batch:
+            raise ValueError(f"{len(seeds)} seeds for a batch of {batch} rows: need one per row")
         limit = min(max_new_tokens, self.token_capacity)
         memory = self.cloud_encoder(points)
-        batch = points.shape[0]
         device = points.device
-        rng = torch.Generator(device=device).manual_seed(seed)
+        rngs = (
+            [torch.Generator(device=device).manual_seed(s) for s in seeds]
+            if temperature > 0.0
+            else None
+        )
         out = torch.full((batch, limit), AFTER_END, dtype=torch.long, device=device)
         finished = torch.zeros(batch, dtype=torch.bool, device=device)
         caches: list[dict[str, Cache]] = [{} for _ in self.token_decoder]
@@ -483,7 +507,7 @@ class CloudToTokens(nn.Module):
             offset += x.shape[1]
             broken = ~torch.isfinite(logits).all(dim=-1)
             pick = next_tokens(
-                logits.masked_fill(broken[:, None], 0.0), temperature, top_k, top_p, rng
+                logits.masked_fill(broken[:, None], 0.0), temperature, top_k, top_p, rngs
             )
             pick = torch.where(broken, torch.full_like(pick, NONFINITE_TOKEN), pick)
             pick = torch.where(finished, torch.full_like(pick, AFTER_END), pick)
@@ -496,7 +520,10 @@ class CloudToTokens(nn.Module):
 
 
 class TokenNetwork(Protocol):
-    """What a generator calls: :class:`CloudToTokens`, an upstream adapter, or a test stub."""
+    """What a generator calls: :class:`CloudToTokens`, an upstream adapter, or a test stub.
+
+    ``generate`` takes points (b,n,6) and ``seeds``, one per row, and returns (b,t) long.
+    """
 
     def generate(
         self,
@@ -506,7 +533,7 @@ class TokenNetwork(Protocol):
         temperature: float,
         top_k: int,
         top_p: float,
-        seed: int,
+        seeds: Sequence[int],
     ) -> torch.Tensor: ...
 
 
@@ -736,13 +763,18 @@ class TokenMeshGenerator:
         raise NotImplementedError
 
     # the loop
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        """One outcome per part, same order; a failing part gets ``error`` and no mesh."""
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
+        """One outcome per part, same order; a failing part gets ``error`` and no mesh.
+
+        ``seeds[i]`` is part i's seed, for its resampling and its network row; ValueError
+        unless ``len(seeds) == len(batch)``.
+        """
+        check_seeds(batch, seeds)
         outcomes: list[PartOutcome | None] = [None] * len(batch)
         ready: list[tuple[int, np.ndarray, PartFrame]] = []
         for i, part in enumerate(batch):
             try:
-                data, frame = model_input(part, self.points_per_part, self.input_scale, seed + i)
+                data, frame = model_input(part, self.points_per_part, self.input_scale, seeds[i])
             except PartRejected as exc:
                 outcomes[i] = PartOutcome(mesh=None, error=str(exc))
             else:
@@ -750,7 +782,7 @@ class TokenMeshGenerator:
         size = self.config.batch_size
         for start in range(0, len(ready), size):
             chunk = ready[start : start + size]
-            rows = self._run([data for _, data, _ in chunk], [seed + i for i, _, _ in chunk])
+            rows = self._run([data for _, data, _ in chunk], [seeds[i] for i, _, _ in chunk])
             for (i, _, frame), row in zip(chunk, rows, strict=True):
                 if isinstance(row, str):
                     outcomes[i] = PartOutcome(mesh=None, error=row)
@@ -758,7 +790,7 @@ class TokenMeshGenerator:
                     outcomes[i] = self._outcome(row, frame, len(batch[i]))
         return [o if o is not None else PartOutcome(None, "not generated") for o in outcomes]
 
-    def _call(self, inputs: list[np.ndarray], seed: int) -> np.ndarray:
+    def _call(self, inputs: list[np.ndarray], seeds: list[int]) -> np.ndarray:
         points = torch.from_numpy(np.stack(inputs)).to(self.device, self.dtype)
         tokens = self.network.generate(
             points,
@@ -766,7 +798,7 @@ class TokenMeshGenerator:
             temperature=self.config.temperature,
             top_k=self.config.top_k,
             top_p=self.config.top_p,
-            seed=seed,
+            seeds=seeds,
         )
         rows = tokens.detach().to("cpu", torch.long).numpy()
         if rows.ndim != 2 or rows.shape[0] != len(inputs):
@@ -776,9 +808,9 @@ class TokenMeshGenerator:
         return rows
 
     def _run(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray | str]:
-        """Token rows (or an error per row) for one network batch."""
+        """Token rows (or an error per row) for one network batch; ``seeds``: one per row."""
         try:
-            return list(self._call(inputs, seeds[0]))
+            return list(self._call(inputs, seeds))
         # A batch the network cannot run (out of memory, a bad row) is retried part by part,
         # so that only the parts that fail alone are lost.
         except Exception as exc:

@@ -22,6 +22,7 @@ Meshes are returned in the ``aabb_center_max_abs_unit`` frame of the part's resa
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -141,6 +142,12 @@ class UpstreamBpt:
 
     Upstream's ``generate(return_codes=True)`` masks the first EOS and all after it to -1;
     the EOS is put back where the mask starts, so a row that never ended stays without one.
+
+    Seeds: upstream samples the whole batch from torch's global generator, so rows cannot
+    have streams of their own. The global generator is seeded with the *first* row's seed
+    and the other seeds are ignored: with temperature > 0 a row's tokens depend on the rows
+    batched with it (and on its position). Temperature 0 runs upstream at 1e-4, as good as
+    greedy: a row's tokens then do not depend on its batch, barring near-ties.
     """
 
     def __init__(self, net: torch.nn.Module) -> None:
@@ -155,9 +162,10 @@ class UpstreamBpt:
         temperature: float,
         top_k: int,
         top_p: float,
-        seed: int,
+        seeds: Sequence[int],
     ) -> torch.Tensor:
-        torch.manual_seed(seed)
+        """points : (b,n,6) -> (b,t) long; only ``seeds[0]`` is used (see the class)."""
+        torch.manual_seed(seeds[0])
 
         def keep(logits: torch.Tensor) -> torch.Tensor:
             return filter_logits(logits, top_k, top_p)

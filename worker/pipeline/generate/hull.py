@@ -14,6 +14,8 @@ V = (budget+4)//2 always fits). Winding is outward, and every mesh is convex and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial import ConvexHull, QhullError
@@ -193,7 +195,8 @@ class HullGenerator:
     def __init__(self, config: HullConfig) -> None:
         self.config = config
 
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        """One outcome per part, same order; a failing part gets ``error`` and no mesh."""
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
+        """One outcome per part, same order; a failing part gets ``error`` and no mesh.
+        ``seeds[i]`` seeds part i's decimation (one seed per part)."""
         budget = self.config.face_budget
-        return each_part(batch, seed, lambda part, s: hull_part(part.points, budget, s))
+        return each_part(batch, seeds, lambda part, s: hull_part(part.points, budget, s))

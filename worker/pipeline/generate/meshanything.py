@@ -22,6 +22,7 @@ Meshes are returned in the ``aabb_center_max_abs_unit`` frame of the part's resa
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -110,7 +111,14 @@ def architecture(**overrides: int | str) -> Architecture:
 class UpstreamMeshAnything:
     """Adapter from upstream's ``MeshAnythingV2`` module to :class:`TokenNetwork`: the same
     steps as its ``forward`` (encode, project the prompt, ``transformer.generate``), minus
-    its detokenizer, so this module decodes the raw ids."""
+    its detokenizer, so this module decodes the raw ids.
+
+    Seeds: transformers samples the whole batch from torch's global generator, so rows
+    cannot have streams of their own. The global generator is seeded with the *first* row's
+    seed and the other seeds are ignored: with temperature > 0 a row's tokens depend on the
+    rows batched with it (and on its position); with temperature 0 (greedy, this model's
+    default) they do not.
+    """
 
     def __init__(self, net: torch.nn.Module) -> None:
         self.net: Any = net  # upstream code, untyped
@@ -124,10 +132,11 @@ class UpstreamMeshAnything:
         temperature: float,
         top_k: int,
         top_p: float,
-        seed: int,
+        seeds: Sequence[int],
     ) -> torch.Tensor:
+        """points : (b,n,6) -> (b,t) long; only ``seeds[0]`` is used (see the class)."""
         net = self.net
-        torch.manual_seed(seed)  # transformers samples from the global generator
+        torch.manual_seed(seeds[0])  # transformers samples from the global generator
         feature = net.point_encoder.encode_latents(points)
         prompt = net.process_point_feature(feature)
         options: dict[str, object] = {

@@ -10,6 +10,7 @@ on a machine that has none (``benchmarks/scaling.py``).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -41,6 +42,6 @@ class StandinGenerator:
     def __init__(self, config: StandinConfig) -> None:
         self.config = config
 
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
         time.sleep(self.config.seconds_per_call)
-        return each_part(batch, seed, lambda part, _s: box_of(part))
+        return each_part(batch, seeds, lambda part, _s: box_of(part))

@@ -12,6 +12,8 @@ reconstruction cannot cover falls back to its hull, recorded in the mesh's ``met
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
@@ -111,8 +113,8 @@ class SurfaceGenerator:
         fallback = hull_part(part.points, c.face_budget, seed)
         return MeshData(fallback.vertices, fallback.faces, {**fallback.meta, "poisson": 0.0})
 
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        return each_part(batch, seed, self.one)
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
+        return each_part(batch, seeds, self.one)
 
 
 class AutoGenerator:
@@ -130,5 +132,5 @@ class AutoGenerator:
             return wrap_part(part.points, part.normals, self.wrap, seed)
         return self.surface.one(part, seed)
 
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
-        return each_part(batch, seed, self.one)
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
+        return each_part(batch, seeds, self.one)

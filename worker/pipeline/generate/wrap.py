@@ -27,6 +27,8 @@ compact surface near the points, which is what the metrics and a viewer see.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -173,8 +175,8 @@ class WrapGenerator:
     def __init__(self, config: WrapConfig) -> None:
         self.config = config
 
-    def generate(self, batch: list[PointCloud], seed: int) -> list[PartOutcome]:
+    def generate(self, batch: list[PointCloud], seeds: Sequence[int]) -> list[PartOutcome]:
         """One outcome per part, same order; a failing part gets ``error`` and no mesh."""
         return each_part(
-            batch, seed, lambda part, s: wrap_part(part.points, part.normals, self.config, s)
+            batch, seeds, lambda part, s: wrap_part(part.points, part.normals, self.config, s)
         )
