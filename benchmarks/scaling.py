@@ -1,4 +1,4 @@
-"""Throughput with more workers, measured side by side in one run.
+"""Throughput with more workers and cross-job batching, side by side in one run.
 
 1. The real pipeline (default segmenter and generator, the procedural chair, 8,192 points):
    jobs per second with 1, 2 and 4 worker processes, each serving every queue. On this

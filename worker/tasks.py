@@ -83,7 +83,45 @@ def _job_logs(**_: Any) -> None:
 def _fresh_runtime_after_fork(**_: Any) -> None:
     global _runtime
     _runtime = None
+    warm_up()
     preload()
+
+
+#: what the stages import on their first call (numpy, scipy, trimesh, open3d, the registries)
+WARM_MODULES = (
+    "worker.pipeline.io",
+    "worker.pipeline.stages",
+    "worker.pipeline.assemble",
+    "worker.pipeline.retrieve",
+    "worker.pipeline.segment",
+    "worker.pipeline.generate",
+    "worker.pipeline.lift",
+    "worker.edits",
+    "open3d",
+    "trimesh",
+)
+
+
+def warm_up() -> float:
+    """Import what the stages use and open the database (checking its migrations) in this
+    worker process before its first task: a new worker (scale-out) otherwise spends its
+    first task's first second importing, on the CPU its neighbours need. Returns seconds."""
+    import importlib
+
+    t0 = time.perf_counter()
+    for name in WARM_MODULES:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # a missing optional library fails its task, not the worker
+            log.warning("warm-up could not import %s: %s", name, exc)
+    try:
+        with runtime().db.session() as s:
+            s.connection()
+    except Exception as exc:  # the database may come up later; tasks retry on it
+        log.warning("warm-up could not reach the database: %s", exc)
+    seconds = time.perf_counter() - t0
+    log.info("warmed up in %.2f s", seconds)
+    return seconds
 
 
 def preload(spec: str | None = None) -> list[str]:

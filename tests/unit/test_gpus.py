@@ -104,3 +104,23 @@ def test_the_standin_generator_sleeps_once_per_call_and_returns_boxes() -> None:
     assert [o.mesh.n_faces for o in out if o.mesh] == [12, 12, 12]
     ext = np.ptp(out[0].mesh.vertices, axis=0)  # type: ignore[union-attr]
     assert ext.max() == 1.0 and ext[2] > ext[0]
+
+
+def test_warm_up_imports_the_stages_and_opens_the_database(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+    import sys
+
+    import worker.tasks as tasks
+
+    monkeypatch.setenv("MESHRAG_HOME", str(tmp_path))
+    monkeypatch.delenv("MESHRAG_DATABASE_URL", raising=False)
+    monkeypatch.setattr(tasks, "_runtime", None)
+    monkeypatch.setattr(tasks, "WARM_MODULES", (*tasks.WARM_MODULES, "no_such_module_here"))
+    with caplog.at_level(logging.INFO, logger="meshrag.tasks"):
+        assert tasks.warm_up() >= 0.0
+    assert "worker.pipeline.retrieve" in sys.modules and "open3d" in sys.modules
+    assert (tmp_path / "meshrag.db").exists()  # opened and migrated before any task
+    assert "could not import no_such_module_here" in caplog.text  # logged, not raised
+    assert "warmed up in" in caplog.text
