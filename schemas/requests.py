@@ -13,6 +13,17 @@ from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt
 #: convex and the shrink-wrapped hull otherwise (see ``worker/pipeline/generate``).
 DEFAULT_SEGMENTER = "convex"
 DEFAULT_GENERATOR = "auto"
+#: faces farther than this many prompt point spacings from the prompt are dropped
+DEFAULT_PRUNE = 3.0
+Prune = Annotated[
+    float,
+    Field(
+        ge=0.0,
+        le=100.0,
+        description="drop a generated face whose centre is farther than this many prompt "
+        "point spacings from every prompt point (caps where parts meet); 0 keeps every face",
+    ),
+]
 
 
 class GenerateRequest(BaseModel):
@@ -40,6 +51,7 @@ class GenerateRequest(BaseModel):
     )
     lifter_config: dict[str, Any] = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64, description="parts per generation task")
+    prune: Prune = DEFAULT_PRUNE
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
     idempotency_key: str | None = Field(default=None, min_length=1, max_length=200)
@@ -118,6 +130,7 @@ class EditRequest(BaseModel):
     lifter: str | None = Field(default=None, min_length=1, max_length=64)
     lifter_config: dict[str, Any] = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64)
+    prune: Prune = DEFAULT_PRUNE
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
     idempotency_key: str | None = Field(default=None, min_length=1, max_length=200)

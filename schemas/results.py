@@ -27,6 +27,9 @@ class PartManifest(BaseModel):
     generator: str
     seed: int
     faces: int = Field(ge=0)
+    pruned_faces: int = Field(
+        default=0, ge=0, description="faces the generator made that no prompt point supports"
+    )
     icp_fitness: float | None = None
     icp_rmse: float | None = None
 

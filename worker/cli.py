@@ -13,7 +13,7 @@ from typing import Any
 
 from schemas.errors import InvalidRequest, MeshragError
 from schemas.jobs import JobState, JobStatus, Stage
-from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
 from worker.config import Settings
 
 STAGES = [s.value for s in Stage]
@@ -72,6 +72,7 @@ def _request(args: argparse.Namespace, client: Any) -> Any:
         generator=args.generator,
         batch_size=args.batch_size,
         seed=args.seed,
+        prune=args.prune,
         priority=args.priority,
         idempotency_key=args.idempotency_key,
         message=args.message,
@@ -233,6 +234,7 @@ def _edit_request(args: argparse.Namespace, client: Any) -> Any:
         lifter=args.lifter,
         batch_size=args.batch_size,
         seed=args.seed,
+        prune=args.prune,
         message=args.message,
         idempotency_key=args.idempotency_key,
     )
@@ -509,6 +511,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             "generator": args.generator,
             "generator_config": gen_config,
             "batch_size": args.batch_size,
+            "prune": args.prune,
             "samples": args.samples,
         },
     )
@@ -527,6 +530,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                     segmenter_config=seg_config,
                     generator_config=gen_config,
                     lift=not args.no_lift,
+                    prune=args.prune,
                 )
             )
         except (ValueError, MeshragError) as exc:
@@ -691,12 +695,23 @@ def _prompt_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lifter-config", help="JSON, e.g. '{\"resolution\": 64}'")
 
 
+def _prune_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--prune",
+        type=float,
+        default=DEFAULT_PRUNE,
+        help="drop generated faces farther than this many prompt point spacings from every "
+        "prompt point (the caps where parts meet); 0 keeps every face",
+    )
+
+
 def _job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--asset", help="add a version to this asset id (default: a new asset)")
     p.add_argument("--name", help="name of the new asset (default: the file's stem)")
     p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--batch-size", type=int, default=8)
+    _prune_option(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--points", type=int, default=8192, help="prompt points (meshes are sampled)")
     p.add_argument("--priority", type=int, default=5, help="0 (most urgent) to 9")
@@ -764,6 +779,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--lifter")
     p.add_argument("--batch-size", type=int, default=8)
+    _prune_option(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--idempotency-key")
     p.add_argument("--message", help="version message")
@@ -857,6 +873,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--batch-size", type=int, default=8)
+    _prune_option(p)
     p.add_argument("--segmenter-config", help="JSON, e.g. '{\"max_parts\": 32}'")
     p.add_argument("--generator-config", help="JSON, e.g. '{\"face_budget\": 400}'")
     p.add_argument("--sweep", default="1,2,4,8,16", help="batch sizes to time ('' to skip)")

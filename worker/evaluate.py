@@ -4,9 +4,9 @@ For each mesh: sample the prompt (8,192 points with normals, seeded), run the me
 score the result against the mesh (``worker.pipeline.metrics``). Beside it, the generator
 alone on the whole object (the ``whole`` segmenter, same face budget per generator call):
 the baseline of the paper's Table 1. Also a stage ablation like its Table 3 (generated parts
-unaligned, after the coarse box step, after ICP) and a batch-size sweep of generation time
-like its Figure 4. Where ``part-labels/<stem>.ply`` exists (colour = ground-truth part),
-segmentation is scored by mean best-match IoU both ways.
+unaligned, after the coarse box step, after ICP, after pruning unsupported faces) and a
+batch-size sweep of generation time like its Figure 4. Where ``part-labels/<stem>.ply``
+exists (colour = ground-truth part), segmentation is scored by mean best-match IoU both ways.
 
 The image lift is scored too (:func:`evaluate_lift`): orthographic front, top and left
 views rendered from the mesh (as PNGs, decoded as a user's upload would be) are lifted at
@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
 from worker.pipeline.metrics import MeshMetrics
 from worker.pipeline.types import IntArray, MeshData, PointCloud
 
@@ -144,7 +144,7 @@ class EvalReport:
             "baseline": {m: self.mean("baseline", m) for m in METRICS},
             "ablation": {
                 stage: {m: float(np.nanmean([o.ablation[stage][m] for o in objs])) for m in METRICS}
-                for stage in ("unaligned", "coarse", "icp")
+                for stage in ("unaligned", "coarse", "icp", "pruned")
             }
             if objs
             else {},
@@ -324,6 +324,7 @@ def evaluate_object(
     segmenter_config: dict[str, Any] | None = None,
     generator_config: dict[str, Any] | None = None,
     lift: bool = True,
+    prune: float = DEFAULT_PRUNE,
 ) -> ObjectReport:
     from worker.pipeline.assemble import place
     from worker.pipeline.run import run_pipeline
@@ -341,6 +342,7 @@ def evaluate_object(
         generator_config=generator_config,
         batch_size=batch_size,
         seed=seed,
+        prune=prune,
     )
     t0 = time.perf_counter()
     from worker.pipeline.assemble import export_scene
@@ -359,7 +361,8 @@ def evaluate_object(
             seed,
         ),
     }
-    ablation["icp"] = _score(result.placed, gt, samples, seed)
+    ablation["icp"] = _score(result.unpruned, gt, samples, seed)
+    ablation["pruned"] = _score(result.placed, gt, samples, seed)
 
     base = run_pipeline(
         cloud,
@@ -368,6 +371,7 @@ def evaluate_object(
         generator_config=generator_config,
         batch_size=batch_size,
         seed=seed,
+        prune=prune,
     )
     seg = None
     if labels_dir is not None and (labels_dir / f"{path.stem}.ply").exists():
@@ -377,7 +381,7 @@ def evaluate_object(
     return ObjectReport(
         name=path.stem,
         faces_gt=gt.n_faces,
-        meshrag=ablation["icp"],
+        meshrag=ablation["pruned"],
         baseline=_score(base.placed, gt, samples, seed),
         ablation=ablation,
         seconds=seconds,

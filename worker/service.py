@@ -14,7 +14,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any, TypeVar
 
 import numpy as np
@@ -329,19 +329,31 @@ def _lift(
 # -- generate -----------------------------------------------------------------------------
 
 
-def _part_clouds(rt: Runtime, parts: list[tuple[int, str]]) -> list[PointCloud]:
-    """(segment label, segmentation blob key) per part -> that segment's points."""
+def _segmentation(rt: Runtime, key: str) -> tuple[PointCloud, IntArray]:
+    """The cloud a job segmented and its labels, from its segmentation blob. The last one
+    read is kept (blobs are content-addressed, so a key always means the same bytes):
+    finalize reads it for its parts and again for pruning."""
+    global _last_segmentation
     from worker.pipeline.stages import cloud_from_npz
 
-    loaded: dict[str, tuple[PointCloud, IntArray]] = {}
+    last = _last_segmentation  # one read: another thread may replace it meanwhile
+    if last is not None and last[0] == key:
+        return last[1]
+    cloud, labels = cloud_from_npz(rt.blobs.get(key))
+    if labels is None:
+        raise MeshragError(f"segmentation blob {key} has no labels")
+    _last_segmentation = (key, (cloud, labels))
+    return cloud, labels
+
+
+_last_segmentation: tuple[str, tuple[PointCloud, IntArray]] | None = None
+
+
+def _part_clouds(rt: Runtime, parts: list[tuple[int, str]]) -> list[PointCloud]:
+    """(segment label, segmentation blob key) per part -> that segment's points."""
     out = []
     for segment, key in parts:
-        if key not in loaded:
-            cloud, labels = cloud_from_npz(rt.blobs.get(key))
-            if labels is None:
-                raise MeshragError(f"segmentation blob {key} has no labels")
-            loaded[key] = (cloud, labels)
-        cloud, labels = loaded[key]
+        cloud, labels = _segmentation(rt, key)
         out.append(cloud.subset(labels == segment))
     return out
 
@@ -390,17 +402,20 @@ def generate_batch(
     lease = timedelta(seconds=rt.settings.part_lease_s)
     worker = worker_name()
 
-    def claim_more(s: Any, claim: uuid.UUID) -> list[repo.ClaimedPart]:
+    def claim_more(
+        s: Any, claim: uuid.UUID, own: bool = True, room: int | None = None
+    ) -> list[repo.ClaimedPart]:
+        """The batch's takeable parts (``own``), then others' with ``fill``, to ``room``."""
         return repo.claim_parts(
             s,
             job_id=job_id,
-            batch=batch,
+            batch=batch if own else None,
             pool=pool,
-            limit=limit,
+            limit=limit if room is None else room,
             claim=claim,
             worker=worker,
             lease_cutoff=utcnow() - lease,
-            fill=fill,
+            fill=fill or not own,
         )
 
     def own_batch(s: Any) -> tuple[dict[str, Any] | None, bool]:
@@ -423,7 +438,8 @@ def generate_batch(
     while True:
         if fill and claimed and len(claimed) < limit and not flushed:
             flushed = True
-            claimed += _flush_wait(rt, pool, limit - len(claimed), claim, worker, lease)
+            more = partial(claim_more, claim=claim, own=False, room=limit - len(claimed))
+            claimed += _flush_wait(rt, more)
         if claimed:
             progress, (result, takeable) = _generate_claimed(
                 rt, claim, claimed, gen_name, gen_config, gen_seed, then=own_batch
@@ -476,10 +492,10 @@ def _aware(t: Any) -> Any:
 
 
 def _flush_wait(
-    rt: Runtime, pool: str, room: int, claim: uuid.UUID, worker: str, lease: Any
+    rt: Runtime, claim_more: Callable[[Any], list[repo.ClaimedPart]]
 ) -> list[repo.ClaimedPart]:
-    """Wait ``batch_flush_s`` for parts of jobs that are being planned now, then claim up
-    to ``room`` more of the pool's parts under the same claim (nothing when none is)."""
+    """Wait ``batch_flush_s`` when jobs are being planned now (their parts are about to
+    arrive), then ``claim_more(session)``; nothing when no job is being planned."""
     from datetime import timedelta
 
     from storage.models import utcnow
@@ -492,17 +508,7 @@ def _flush_wait(
             return []
     time.sleep(rt.settings.batch_flush_s)
     with rt.db.session() as s:
-        return repo.claim_parts(
-            s,
-            job_id=uuid.UUID(int=0),
-            batch=None,
-            pool=pool,
-            limit=room,
-            claim=claim,
-            worker=worker,
-            lease_cutoff=utcnow() - lease,
-            fill=True,
-        )
+        return claim_more(s)
 
 
 class _LeaseRenewal:
@@ -725,6 +731,7 @@ def finalize(
     if on_progress is not None:
         on_progress(Stage.retrieve, 0.0)
     placed = []
+    part_meshes = []  # in the generator's frame, as the part blobs hold them
     manifests: list[PartManifest] = []
     retrieve_seconds: list[float] = []
     clouds = _part_clouds(rt, [(p[1], p[3]) for p in ok])
@@ -736,6 +743,7 @@ def finalize(
         pose, world = place_part(mesh, cloud, seed=gen_seed + index)
         retrieve_seconds.append(time.perf_counter() - t0)
         placed.append(world)
+        part_meshes.append(mesh)
         manifests.append(
             PartManifest(
                 part_id=part_id(job_id, index),
@@ -745,7 +753,7 @@ def finalize(
                 segment=segment,
                 points=count,
                 generator=gen_name,
-                seed=gen_seed,
+                seed=gen_seed + index,
                 faces=int(faces or mesh.n_faces),
                 icp_fitness=pose.fitness,
                 icp_rmse=pose.rmse,
@@ -753,6 +761,33 @@ def finalize(
         )
         if on_progress is not None and n % 4 == 3:
             on_progress(Stage.retrieve, (n + 1) / len(ok))
+
+    # faces no prompt point supports (caps where parts meet) are dropped; a pruned part is
+    # stored again (its blob is written with the GLB), so the manifest is what the GLB holds
+    t0 = time.perf_counter()
+    pruned_blobs: list[tuple[bytes, str]] = []
+    if placed and seg_key and request.prune > 0:
+        from storage.blobs import blob_key
+        from worker.pipeline.assemble import mesh_to_ply
+        from worker.pipeline.prune import keep_faces, supported_faces
+
+        prompt_cloud, _ = _segmentation(rt, seg_key)
+        for n, keep in enumerate(supported_faces(placed, prompt_cloud.points, request.prune)):
+            if keep is None:
+                continue
+            kept_mesh = keep_faces(part_meshes[n], keep)
+            placed[n] = keep_faces(placed[n], keep)
+            data = mesh_to_ply(kept_mesh)
+            pruned_blobs.append((data, "application/x-ply"))
+            ref = BlobRef(key=blob_key(data), size=len(data), media_type="application/x-ply")
+            manifests[n] = manifests[n].model_copy(
+                update={
+                    "mesh": ref,
+                    "faces": kept_mesh.n_faces,
+                    "pruned_faces": int(np.count_nonzero(~keep)),
+                }
+            )
+    t_prune = time.perf_counter() - t0
 
     if kept:  # an edit: the kept parts first, by reference, placed by their new transforms
         from worker.pipeline.assemble import place
@@ -796,13 +831,16 @@ def finalize(
             parts=manifests,
         )
         data = json.dumps(manifest.model_dump(mode="json"), sort_keys=True).encode()
-        # one batch: the GLB and the manifest are flushed to disk together
-        written[:] = put_many(rt.blobs, [(glb, "model/gltf-binary"), (data, "application/json")])
+        # one batch: pruned parts, the GLB and the manifest are flushed to disk together
+        written[:] = put_many(
+            rt.blobs,
+            [*pruned_blobs, (glb, "model/gltf-binary"), (data, "application/json")],
+        )[-2:]
         return written[0], written[1]
 
     stage_seconds: dict[str, float] = {
         Stage.retrieve: sum(retrieve_seconds),
-        Stage.assemble: t_assemble,
+        Stage.assemble: t_prune + t_assemble,  # pruning, then the GLB
     }
     with rt.db.session() as s:
         # a second finalizer of this job (redelivered, requeued) waits here, then stops
@@ -820,6 +858,14 @@ def finalize(
         }
         if edit is not None:
             stats.update(kept_parts=len(kept), new_parts=len(manifests) - len(kept))
+        repo.record_blobs(
+            s,
+            [
+                BlobRef(key=m.mesh.key, size=m.mesh.size, media_type=m.mesh.media_type)
+                for m in manifests
+                if m.pruned_faces
+            ],
+        )
         version = repo.commit_version(
             s,
             asset_id=asset_id,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -57,6 +58,25 @@ def pg_url() -> Iterator[str]:
     with admin.connect() as c:
         c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
+
+
+def worker_env(pg: str, broker: str, tmp: Path, **extra: str) -> dict[str, str]:
+    """The environment of workers (and their client) that a test runs on its own: this
+    process's environment without MESHRAG_*, then database ``pg``, broker and result backend
+    ``broker``, home and blobs under ``tmp``, and ``extra``."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
+    env.update(
+        {
+            "MESHRAG_HOME": str(tmp / "home"),
+            "MESHRAG_BLOB_URL": str(tmp / "blobs"),
+            "MESHRAG_DATABASE_URL": pg,
+            "MESHRAG_BROKER_URL": broker,
+            "MESHRAG_RESULT_BACKEND": broker,
+            "PYTHONUNBUFFERED": "1",
+            **extra,
+        }
+    )
+    return env
 
 
 @pytest.fixture

@@ -26,7 +26,7 @@ import pytest
 from schemas import GenerateRequest, JobState, PointCloudPrompt
 from storage import repo
 from storage.models import Part
-from tests.integration.conftest import REDIS
+from tests.integration.conftest import REDIS, worker_env
 from worker.client import Client
 from worker.config import Settings
 from worker.devcluster import Cluster
@@ -226,18 +226,7 @@ def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
     port = _free_port()
     server = _redis_server(port, tmp_path)
     broker = f"redis://127.0.0.1:{port}/0"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
-    env.update(
-        {
-            "MESHRAG_HOME": str(tmp_path / "home"),
-            "MESHRAG_BLOB_URL": str(tmp_path / "blobs"),
-            "MESHRAG_DATABASE_URL": own_pg_url,
-            "MESHRAG_BROKER_URL": broker,
-            "MESHRAG_RESULT_BACKEND": broker,
-            "MESHRAG_STALE_AFTER_S": "6",
-            "PYTHONUNBUFFERED": "1",
-        }
-    )
+    env = worker_env(own_pg_url, broker, tmp_path, MESHRAG_STALE_AFTER_S="6")
     client = Client(Settings.from_env(env))
     cluster = Cluster(env=env, logs=tmp_path / "logs")
     jobs: list[uuid.UUID] = []

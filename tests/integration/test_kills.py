@@ -19,7 +19,7 @@ import pytest
 
 from schemas import GenerateRequest, JobState
 from storage.models import Part
-from tests.integration.conftest import REDIS
+from tests.integration.conftest import REDIS, worker_env
 from worker.client import Client
 from worker.config import Settings
 from worker.devcluster import Cluster
@@ -28,22 +28,6 @@ from worker.pipeline.samples import separated_spheres, write_ply
 pytestmark = pytest.mark.integration
 
 KILLS = int(os.environ.get("MESHRAG_TEST_KILLS", "20"))
-
-
-def _env(pg: str, broker: str, tmp: Path, **extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
-    env.update(
-        {
-            "MESHRAG_HOME": str(tmp / "home"),
-            "MESHRAG_BLOB_URL": str(tmp / "blobs"),
-            "MESHRAG_DATABASE_URL": pg,
-            "MESHRAG_BROKER_URL": broker,
-            "MESHRAG_RESULT_BACKEND": broker,
-            "PYTHONUNBUFFERED": "1",
-            **extra,
-        }
-    )
-    return env
 
 
 def _request(client: Client, tmp: Path, n: int, seconds: float) -> GenerateRequest:
@@ -70,6 +54,11 @@ def _holders(client: Client) -> dict[int, int]:
         pid = int(str(who).rsplit(":", 1)[1])
         out[pid] = out.get(pid, 0) + 1
     return out
+
+
+def _done(client: Client) -> int:
+    with client.rt.db.session() as s:
+        return int(s.query(Part).filter(Part.status == "done").count())
 
 
 def _group_of(pid: int) -> int | None:
@@ -101,7 +90,7 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
 
     broker = f"{REDIS}/12"
     redis.Redis.from_url(broker).flushdb()
-    env = _env(
+    env = worker_env(
         own_pg_url,
         broker,
         tmp_path,
@@ -114,6 +103,12 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
     jobs: list[uuid.UUID] = []
     kills: list[tuple[str, int]] = []
     rng = np.random.default_rng(0)  # which holder dies, and when in its call
+
+    def top_up() -> None:  # eight jobs in flight: both workers busy, kills spread over jobs
+        unfinished = [j for j in jobs if not client.status(j).state.finished]
+        for _ in range(8 - len(unfinished)):
+            jobs.append(client.submit(_request(client, tmp_path, len(jobs), 1.0)))
+
     try:
         cluster.start("front", "front")
         cluster.start("finalize", "finalize")
@@ -125,10 +120,7 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
         deadline = time.monotonic() + 600
         while len(kills) < KILLS:
             assert time.monotonic() < deadline, f"only {len(kills)} kills in time"
-            unfinished = [j for j in jobs if not client.status(j).state.finished]
-            while len(unfinished) < 8:  # keep both workers busy, kills spread over jobs
-                jobs.append(client.submit(_request(client, tmp_path, len(jobs), 1.0)))
-                unfinished.append(jobs[-1])
+            top_up()
             live = {cluster.procs[n].pid: n for n in gpus if cluster.procs[n].poll() is None}
             holding = [
                 (live[group], held)
@@ -148,6 +140,13 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
             cluster.start(replacement, "gpu")
             gpus.append(replacement)
             cluster.wait_ready([replacement])
+            # the next kill once a batch's worth of parts has been generated since this one
+            # (else every batch is killed, not a worker now and then)
+            done = _done(client)
+            while _done(client) < done + 4:
+                assert time.monotonic() < deadline, "no progress after a kill"
+                top_up()
+                time.sleep(0.1)
         end = time.monotonic() + 300
         while not all(client.status(j).state.finished for j in jobs):
             assert time.monotonic() < end, [
@@ -176,7 +175,7 @@ def test_sigterm_finishes_the_batch_in_hand_and_the_rest_waits(
 
     broker = f"{REDIS}/12"
     redis.Redis.from_url(broker).flushdb()
-    env = _env(own_pg_url, broker, tmp_path, MESHRAG_CROSS_JOB="0")
+    env = worker_env(own_pg_url, broker, tmp_path, MESHRAG_CROSS_JOB="0")
     client = Client(Settings.from_env(env))
     cluster = Cluster(env=env, logs=tmp_path / "logs")
     try:

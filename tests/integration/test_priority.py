@@ -12,8 +12,7 @@ import pytest
 
 from schemas import GenerateRequest, JobState
 from storage.models import Part
-from tests.integration.conftest import REDIS
-from tests.integration.test_kills import _env
+from tests.integration.conftest import REDIS, worker_env
 from worker.client import Client
 from worker.config import Settings
 from worker.devcluster import Cluster
@@ -30,7 +29,7 @@ def test_an_urgent_job_is_generated_before_the_bulk_queued_ahead_of_it(
 
     broker = f"{REDIS}/12"
     redis.Redis.from_url(broker).flushdb()
-    env = _env(own_pg_url, broker, tmp_path, MESHRAG_CROSS_JOB=cross)
+    env = worker_env(own_pg_url, broker, tmp_path, MESHRAG_CROSS_JOB=cross)
     client = Client(Settings.from_env(env))
     path = tmp_path / "spheres.ply"
     path.write_bytes(write_ply(separated_spheres(1)))

@@ -85,7 +85,7 @@ def test_eval_prints_the_tables_and_writes_json_markdown_and_plot(tmp_path: Path
     summary = report["summary"]
     for method in ("meshrag", "baseline"):
         assert set(summary[method]) >= {"cd_l1", "f_score_002", "normal_consistency", "faces"}
-    assert set(summary["ablation"]) == {"unaligned", "coarse", "icp"}
+    assert set(summary["ablation"]) == {"unaligned", "coarse", "icp", "pruned"}
     # the method places parts: ICP-aligned beats unaligned parts by a wide margin
     assert (
         summary["ablation"]["icp"]["f_score_002"]

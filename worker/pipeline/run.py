@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.requests import DEFAULT_GENERATOR, DEFAULT_SEGMENTER
+from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
 from worker.pipeline.assemble import place
 from worker.pipeline.retrieve import Pose, retrieve_pose
 from worker.pipeline.stages import PartCloud, make_batches, split_parts
@@ -22,7 +22,9 @@ from worker.pipeline.types import IntArray, MeshData, PointCloud
 @dataclass
 class PipelineResult:
     """One run. ``meshes[i]`` is part i in its generator's frame (None: it failed, see
-    ``errors[i]``); ``poses[i]`` places it; ``placed`` holds the placed meshes that exist."""
+    ``errors[i]``); ``poses[i]`` places it; ``placed`` holds the placed meshes that exist,
+    without the faces no prompt point supports (``worker.pipeline.prune``); ``unpruned``
+    the same placed meshes with every face."""
 
     labels: IntArray  # (n,) segment label per prompt point
     parts: list[PartCloud]
@@ -32,6 +34,7 @@ class PipelineResult:
     placed: list[MeshData]
     seconds: dict[str, float] = field(default_factory=dict)
     generator_calls: int = 0
+    unpruned: list[MeshData] = field(default_factory=list)
 
     @property
     def faces(self) -> int:
@@ -84,6 +87,7 @@ def run_pipeline(
     batch_size: int = 8,
     seed: int = 0,
     icp: bool = True,
+    prune: float = DEFAULT_PRUNE,
 ) -> PipelineResult:
     """cloud : prompt with normals (see ``stages.prepare_cloud``). Seconds per stage are
     wall times of the computation alone."""
@@ -104,13 +108,19 @@ def run_pipeline(
         poses.append(pose)
         placed.append(place(mesh, pose.final))
     t3 = time.perf_counter()
+    from worker.pipeline.prune import keep_faces, supported_faces
+
+    keep = supported_faces(placed, cloud.points, prune)
+    pruned = [keep_faces(m, k) for m, k in zip(placed, keep, strict=True)]
+    t4 = time.perf_counter()
     return PipelineResult(
         labels=labels,
         parts=parts,
         meshes=meshes,
         errors=errors,
         poses=poses,
-        placed=placed,
-        seconds={"segment": t1 - t0, "generate": t2 - t1, "retrieve": t3 - t2},
+        placed=pruned,
+        seconds={"segment": t1 - t0, "generate": t2 - t1, "retrieve": t3 - t2, "prune": t4 - t3},
         generator_calls=calls,
+        unpruned=placed,
     )
