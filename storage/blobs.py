@@ -35,7 +35,7 @@ import hashlib
 import os
 import re
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 from urllib.parse import unquote, urlsplit
@@ -65,6 +65,43 @@ _S3_PROTOCOLS = frozenset({"s3", "s3a"})
 
 class CorruptBlob(ValueError):
     """The bytes stored under a key no longer hash to that key."""
+
+
+class BlobStoreUnavailable(ConnectionError):
+    """The blob store could not be reached (connection refused or reset, a timeout, a
+    throttling or 5xx answer): a transient error, which tasks retry with backoff."""
+
+
+#: exception class names (anywhere in an error's MRO) that mean the store is unreachable:
+#: botocore's and aiohttp's, named so that this module imports neither
+_UNREACHABLE = {
+    "EndpointConnectionError",
+    "ConnectTimeoutError",
+    "ReadTimeoutError",
+    "ConnectionClosedError",
+    "ClientConnectorError",
+    "ServerDisconnectedError",
+    "ClientOSError",
+}
+_RETRYABLE_CODES = {"SlowDown", "ServiceUnavailable", "InternalError", "RequestTimeout"}
+
+
+def _unreachable(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what caused it) says the store is down rather than the request
+    bad: a network error, or an S3 answer asking to come back later."""
+    seen: set[int] = set()
+    err: BaseException | None = exc
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, (ConnectionError, TimeoutError)):
+            return True
+        if any(c.__name__ in _UNREACHABLE for c in type(err).__mro__):
+            return True
+        code = str(getattr(err, "response", {}).get("Error", {}).get("Code", ""))
+        if code in _RETRYABLE_CODES:
+            return True
+        err = err.__cause__ or err.__context__
+    return False
 
 
 class InvalidBlobKey(ValueError):
@@ -351,13 +388,15 @@ class FsspecBlobStore:
         extra: dict[str, Any] = {}
         if self.protocol in _S3_PROTOCOLS:
             extra["ContentType"] = media_type
-        self.fs.pipe_file(self.path_for(key), data, **extra)
+        with self._reachable("put", key):
+            self.fs.pipe_file(self.path_for(key), data, **extra)
         return BlobRef(key=key, size=len(data), media_type=media_type)
 
     def get(self, ref_or_key: BlobRef | str) -> bytes:
         key = _key_of(ref_or_key)
         try:
-            data = self.fs.cat_file(self.path_for(key))
+            with self._reachable("get", key):
+                data = self.fs.cat_file(self.path_for(key))
         except FileNotFoundError:
             raise NotFound(f"blob {key} not found in {self.url}") from None
         return _verified(key, bytes(data), self.url)
@@ -365,7 +404,22 @@ class FsspecBlobStore:
     def exists(self, key: str) -> bool:
         path = self.path_for(key)
         self.fs.invalidate_cache(path)
-        return bool(self.fs.exists(path))
+        with self._reachable("exists", key):
+            return bool(self.fs.exists(path))
+
+    @contextlib.contextmanager
+    def _reachable(self, what: str, key: str) -> Iterator[None]:
+        """Turn the backend's "cannot reach the store" errors into BlobStoreUnavailable."""
+        try:
+            yield
+        except FileNotFoundError:
+            raise
+        except Exception as exc:
+            if _unreachable(exc):
+                raise BlobStoreUnavailable(
+                    f"blob store {self.url} unavailable ({what} {key}): {type(exc).__name__}: {exc}"
+                ) from exc
+            raise
 
     def delete(self, key: str) -> None:
         with contextlib.suppress(FileNotFoundError):

@@ -416,3 +416,31 @@ def test_a_job_runs_end_to_end_on_s3_blobs(
     assert {prompt.blob.key, st.result.mesh.key, st.result.manifest.key} <= keys
     manifest = client.manifest(st.result.asset_id)
     assert {p.mesh.key for p in manifest.parts} <= keys
+
+
+def test_an_unreachable_s3_store_is_a_named_transient_error(
+    s3_env: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Nothing listens on the endpoint: put and get say the store is unavailable (a
+    ConnectionError, which tasks retry), naming it; a missing blob is still NotFound."""
+    import socket
+
+    from storage.blobs import BlobStoreUnavailable
+    from worker.tasks import transient_errors
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed once the block ends: connections are refused
+    options: dict[str, Any] = {
+        "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}"},
+        "config_kwargs": {"connect_timeout": 1, "retries": {"max_attempts": 1}},
+    }
+    down = FsspecBlobStore(f"s3://{BUCKET}/down", storage_options=options)
+    with pytest.raises(BlobStoreUnavailable, match=rf"blob store s3://{BUCKET}/down unavailable"):
+        down.put(b"data")
+    with pytest.raises(BlobStoreUnavailable) as info:
+        down.get("0" * 64)
+    assert isinstance(info.value, transient_errors())
+    up = FsspecBlobStore(f"s3://{BUCKET}/up")
+    with pytest.raises(NotFound):
+        up.get("0" * 64)
