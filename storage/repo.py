@@ -410,9 +410,12 @@ def planning_jobs(session: Session, since: datetime) -> int:
     )
 
 
-def touch_job(session: Session, job_id: uuid.UUID) -> None:
-    """Mark the job as having moved now (a requeue restarts its clock)."""
-    session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow()))
+def touch_job(session: Session, job_id: uuid.UUID, *, count_attempt: bool = False) -> None:
+    """Mark the job as having moved now (a requeue restarts its clock); ``count_attempt``
+    counts the requeue as one more delivery (when it does not start from plan, which
+    counts its own)."""
+    extra = {"attempts": Job.attempts + 1} if count_attempt else {}
+    session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow(), **extra))
 
 
 def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:

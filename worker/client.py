@@ -338,21 +338,24 @@ class Client:
             )
             return job.id, created
 
-    def _dispatch(self, job_id: uuid.UUID, priority: int) -> None:
+    def _dispatch(self, job_id: uuid.UUID, priority: int, task: str = "plan") -> None:
+        """Send the job's first task (or, for a reaped job whose parts are all generated,
+        its ``finalize``)."""
         if self.settings.embedded:
             from worker.embedded import EmbeddedExecutor
 
             EmbeddedExecutor(self.rt).submit(job_id)
             return
-        from worker.app import TASK_PLAN, make_app
+        from worker.app import TASK_FINALIZE, TASK_PLAN, make_app
 
         if self._celery is None:
             self._celery = make_app(self.settings)
         # Celery's Redis priority: lower number first, as in the request.
         # ignore_result: status lives in the database; a result subscription would only add
         # a round trip (and a long retry loop when Redis is down)
+        name, queue = (TASK_FINALIZE, "finalize") if task == "finalize" else (TASK_PLAN, "front")
         self._celery.send_task(
-            TASK_PLAN, args=[str(job_id)], queue="front", priority=priority, ignore_result=True
+            name, args=[str(job_id)], queue=queue, priority=priority, ignore_result=True
         )
 
     def cancel(self, job_id: uuid.UUID | str) -> JobStatus:
@@ -371,9 +374,16 @@ class Client:
         from worker.service import reap
 
         def again(job_id: uuid.UUID) -> None:
+            from worker.service import resume_with
+
             with self.rt.db.session() as s:
                 priority = repo.get_job(s, job_id).priority
-            self._dispatch(job_id, priority)
+            if resume_with(self.rt, job_id) == "finalize":
+                with self.rt.db.session() as s:
+                    repo.touch_job(s, job_id, count_attempt=True)
+                self._dispatch(job_id, priority, task="finalize")
+            else:
+                self._dispatch(job_id, priority)
 
         return reap(
             self.rt, stale_after_s, again if requeue and not self.settings.embedded else None

@@ -1002,6 +1002,17 @@ def reap(
     return out
 
 
+def resume_with(rt: Runtime, job_id: uuid.UUID) -> str:
+    """The task a requeued job starts again from: ``finalize`` when it has parts and all
+    of them are generated or failed (what was lost is its chord's callback: a worker died
+    between the last batch and sending it), else ``plan``."""
+    with rt.db.session() as s:
+        parts = repo.parts_of(s, job_id)
+        if parts and all(p.status not in repo.OPEN for p in parts):
+            return "finalize"
+    return "plan"
+
+
 # -- failure ------------------------------------------------------------------------------
 
 

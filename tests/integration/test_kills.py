@@ -94,14 +94,17 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
         own_pg_url,
         broker,
         tmp_path,
-        # a killed worker's message comes back after 6 s; its parts' leases lapse in 2 s
+        # a killed worker's message comes back after 6 s; its parts' leases lapse in 2 s;
+        # a job that stopped moving for 20 s is requeued by the reaper
         MESHRAG_VISIBILITY_TIMEOUT_S="6",
         MESHRAG_PART_LEASE_S="2",
+        MESHRAG_STALE_AFTER_S="20",
     )
     client = Client(Settings.from_env(env))
     cluster = Cluster(env=env, logs=tmp_path / "logs")
     jobs: list[uuid.UUID] = []
     kills: list[tuple[str, int]] = []
+    reaped: list[tuple[uuid.UUID, str]] = []
     rng = np.random.default_rng(0)  # which holder dies, and when in its call
 
     def top_up() -> None:  # eight jobs in flight: both workers busy, kills spread over jobs
@@ -150,11 +153,17 @@ def test_kill_9_a_gpu_worker_mid_batch_20_times(own_pg_url: str, tmp_path: Path)
         end = time.monotonic() + 300
         while not all(client.status(j).state.finished for j in jobs):
             assert time.monotonic() < end, [
-                (str(j), client.status(j).state, client.status(j).stage) for j in jobs
+                (str(j), client.status(j).state, client.status(j).stage)
+                for j in jobs
+                if not client.status(j).state.finished
             ]
+            # what a periodic `meshrag reap` does in production: a worker killed between its
+            # last batch and sending the chord's callback leaves a job that no message moves
+            reaped.extend(client.reap())
             time.sleep(0.5)
         ok, failed = _check_outcomes(client, jobs)
         print(f"{len(kills)} kills {kills}; {len(jobs)} jobs: {ok} succeeded, {len(failed)} failed")
+        print(f"reaper: {reaped}")
         for message in failed:
             print("  failed:", message)
         assert len(kills) == KILLS

@@ -258,3 +258,25 @@ def test_visibility_timeout_from_the_environment(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setenv("MESHRAG_VISIBILITY_TIMEOUT_S", "-3")
     with pytest.raises(ValueError, match="MESHRAG_VISIBILITY_TIMEOUT_S"):
         visibility_timeout_s()
+
+
+def test_a_reaped_job_resumes_at_finalize_once_every_part_is_generated(
+    client: Client, tmp_path: Path
+) -> None:
+    """A worker killed between its last batch and the chord's callback leaves every part
+    done and no message: the reaper sends finalize, not a new plan (which would generate
+    everything again)."""
+    rt = client.rt
+    (job,) = planned_jobs(client, tmp_path, 1)
+    assert service.resume_with(rt, job) == "plan"  # parts pending
+    service.generate_batch(rt, job, 0, fill=False)
+    assert service.resume_with(rt, job) == "finalize"
+    with rt.db.session() as s:
+        before = repo.get_job(s, job).attempts
+        repo.touch_job(s, job, count_attempt=True)
+    with rt.db.session() as s:
+        assert repo.get_job(s, job).attempts == before + 1
+    (other,) = planned_jobs(client, tmp_path / "other", 1)
+    with rt.db.session() as s:
+        repo.add_parts(s, other, [])
+    assert service.resume_with(rt, other) == "plan"  # no parts: planning was lost
