@@ -330,30 +330,28 @@ def _lift(
 
 
 def _segmentation(rt: Runtime, key: str) -> tuple[PointCloud, IntArray]:
-    """The cloud a job segmented and its labels, from its segmentation blob. The last one
-    read is kept (blobs are content-addressed, so a key always means the same bytes):
-    finalize reads it for its parts and again for pruning."""
-    global _last_segmentation
+    """The cloud a job segmented and its labels, from its segmentation blob."""
     from worker.pipeline.stages import cloud_from_npz
 
-    last = _last_segmentation  # one read: another thread may replace it meanwhile
-    if last is not None and last[0] == key:
-        return last[1]
     cloud, labels = cloud_from_npz(rt.blobs.get(key))
     if labels is None:
         raise MeshragError(f"segmentation blob {key} has no labels")
-    _last_segmentation = (key, (cloud, labels))
     return cloud, labels
 
 
-_last_segmentation: tuple[str, tuple[PointCloud, IntArray]] | None = None
-
-
-def _part_clouds(rt: Runtime, parts: list[tuple[int, str]]) -> list[PointCloud]:
-    """(segment label, segmentation blob key) per part -> that segment's points."""
+def _part_clouds(
+    rt: Runtime,
+    parts: list[tuple[int, str]],
+    loaded: dict[str, tuple[PointCloud, IntArray]] | None = None,
+) -> list[PointCloud]:
+    """(segment label, segmentation blob key) per part -> that segment's points. Each
+    blob is read once, into ``loaded`` (give a dict to keep the segmentations read)."""
+    loaded = {} if loaded is None else loaded
     out = []
     for segment, key in parts:
-        cloud, labels = _segmentation(rt, key)
+        if key not in loaded:
+            loaded[key] = _segmentation(rt, key)
+        cloud, labels = loaded[key]
         out.append(cloud.subset(labels == segment))
     return out
 
@@ -424,11 +422,9 @@ def generate_batch(
     claim = uuid.uuid4()
     with rt.db.session() as s:
         job = repo.get_job(s, job_id)
-        if JobState(job.status).finished:
-            return {"batch": batch, "status": "skipped", "parts": []}
-        if job.cancel_requested:
-            repo.cancel_job(s, job_id)
-            return {"batch": batch, "status": "canceled", "parts": []}
+        stopped = _stopped(s, job, batch)
+        if stopped is not None:
+            return stopped
         request = _request(job.kind, job.request)
         gen_name, gen_config, gen_seed = _generation(request, job.edit)
         pool = pool_key(gen_name, gen_config)
@@ -458,17 +454,25 @@ def generate_batch(
             claimed = claim_more(s, claim)
 
 
+def _stopped(s: Any, job: Any, batch: int) -> dict[str, Any] | None:
+    """The batch task's result when its job finished (``skipped``) or is to stop
+    (``canceled``, which this marks), else None: generate on."""
+    if JobState(job.status).finished:
+        return {"batch": batch, "status": "skipped", "parts": []}
+    if job.cancel_requested:
+        repo.cancel_job(s, job.id)
+        return {"batch": batch, "status": "canceled", "parts": []}
+    return None
+
+
 def _own_batch(
     s: Any, job_id: uuid.UUID, batch: int, started: float | None, lease_cutoff: Any
 ) -> tuple[dict[str, Any] | None, bool]:
     """Where the job's batch stands: (the task's result once no part is open — or the
     job finished or was canceled —, else None; whether an open part may be taken now)."""
-    job = repo.get_job(s, job_id)
-    if JobState(job.status).finished:
-        return {"batch": batch, "status": "skipped", "parts": []}, False
-    if job.cancel_requested:
-        repo.cancel_job(s, job_id)
-        return {"batch": batch, "status": "canceled", "parts": []}, False
+    stopped = _stopped(s, repo.get_job(s, job_id), batch)
+    if stopped is not None:
+        return stopped, False
     rows = repo.parts_of(s, job_id, batch)
     open_parts = [p for p in rows if p.status in repo.OPEN]
     if not open_parts:
@@ -734,7 +738,8 @@ def finalize(
     part_meshes = []  # in the generator's frame, as the part blobs hold them
     manifests: list[PartManifest] = []
     retrieve_seconds: list[float] = []
-    clouds = _part_clouds(rt, [(p[1], p[3]) for p in ok])
+    segmentations: dict[str, tuple[PointCloud, IntArray]] = {}
+    clouds = _part_clouds(rt, [(p[1], p[3]) for p in ok], segmentations)
     for n, (index, segment, count, _, mesh_key, _, _, faces) in enumerate(ok):
         assert mesh_key is not None
         mesh = mesh_from_bytes(rt.blobs.get(mesh_key))
@@ -771,7 +776,9 @@ def finalize(
         from worker.pipeline.assemble import mesh_to_ply
         from worker.pipeline.prune import keep_faces, supported_faces
 
-        prompt_cloud, _ = _segmentation(rt, seg_key)
+        if seg_key not in segmentations:
+            segmentations[seg_key] = _segmentation(rt, seg_key)
+        prompt_cloud, _ = segmentations[seg_key]
         for n, keep in enumerate(supported_faces(placed, prompt_cloud.points, request.prune)):
             if keep is None:
                 continue
@@ -858,14 +865,7 @@ def finalize(
         }
         if edit is not None:
             stats.update(kept_parts=len(kept), new_parts=len(manifests) - len(kept))
-        repo.record_blobs(
-            s,
-            [
-                BlobRef(key=m.mesh.key, size=m.mesh.size, media_type=m.mesh.media_type)
-                for m in manifests
-                if m.pruned_faces
-            ],
-        )
+        repo.record_blobs(s, [m.mesh for m in manifests if m.pruned_faces])
         version = repo.commit_version(
             s,
             asset_id=asset_id,
@@ -978,10 +978,7 @@ def reap(
         ]
     for job_id, attempts, stage, status, created in stale:
         queued = status == JobState.queued.value
-        if created.tzinfo is None:  # SQLite hands timestamps back naive (they are UTC)
-            from datetime import UTC
-
-            created = created.replace(tzinfo=UTC)
+        created = _aware(created)
         left = created > never_started if queued else attempts < rt.settings.max_attempts
         if requeue is not None and left:
             with rt.db.session() as s:

@@ -24,6 +24,8 @@ and raised normal consistency from 0.837 to 0.853 and F@0.02 from 0.940 to 0.954
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from worker.pipeline.types import BoolArray, FloatArray, MeshData
@@ -37,9 +39,13 @@ def point_spacing(points: FloatArray, seed: int = 0) -> float:
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, dtype=np.float64)
+    return _spacing(cKDTree(pts), pts, seed)
+
+
+def _spacing(tree: Any, pts: FloatArray, seed: int) -> float:
+    """:func:`point_spacing` with the points' KD-tree already built."""
     if len(pts) < 2:
         raise ValueError(f"point spacing needs at least 2 points, got {len(pts)}")
-    tree = cKDTree(pts)
     probe = pts
     if len(pts) > SPACING_SAMPLE:
         probe = pts[np.random.default_rng(seed).choice(len(pts), SPACING_SAMPLE, replace=False)]
@@ -63,8 +69,8 @@ def supported_faces(
     if spacings <= 0 or not placed:
         return [None] * len(placed)
     pts = np.asarray(points, dtype=np.float64)
-    limit = spacings * point_spacing(pts)
-    tree = cKDTree(pts)
+    tree = cKDTree(pts)  # one tree: the spacing and the faces' distances
+    limit = spacings * _spacing(tree, pts, 0)
     out: list[BoolArray | None] = []
     for mesh in placed:
         if mesh.n_faces == 0:
