@@ -2,7 +2,7 @@
 
 Needs Redis and PostgreSQL on this machine (the integration-test services). Starts one
 meshrag worker per queue and one bare-chord worker per queue, runs the same prompt N times
-distributed (and once embedded), and prints, side by side from the same run:
+distributed, interleaved with the bare chord, and prints, side by side from the same run:
 
 * per-stage compute seconds (median over runs), retrieval ms per part (median);
 * our wall time, compute time, and overhead = wall − compute;
@@ -75,6 +75,7 @@ def main() -> int:
                 job = client.submit(
                     GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size)
                 )
+                submit = time.time() - t0
                 st = client.wait(job, timeout=300, poll=0.02)
                 if st.state is not JobState.succeeded or st.result is None or not st.finished_at:
                     raise SystemExit(f"job failed: {st.error}")
@@ -95,6 +96,9 @@ def main() -> int:
                     "overhead": wall - compute,
                     "in_tasks": in_tasks,
                     "queued": wall - in_tasks,
+                    "submit": submit,
+                    "between": wall - in_tasks - submit,
+                    "in_tasks_not_compute": in_tasks - compute,
                     "retrieve_ms": float(stats["retrieve_ms_median"]),
                     **st.result.stage_seconds,
                 }
@@ -131,8 +135,20 @@ def main() -> int:
                 f"   {med['overhead'] / bare_med:6.2f}x bare   (queue + DB + blobs + submit)"
             )
             print(
+                f"    submit                     {med['submit']:8.4f}"
+                "   (validate, insert the job, send its first task)"
+            )
+            print(
+                f"    in tasks, not compute      {med['in_tasks_not_compute']:8.4f}"
+                "   (DB, blobs, decoding: benchmarks/job_profile.py splits it)"
+            )
+            print(
+                f"    between tasks              {med['between']:8.4f}"
+                f"   {med['between'] / bare_med:6.2f}x bare   (hops, chord bookkeeping)"
+            )
+            print(
                 f"  queued = wall - in tasks     {med['queued']:8.4f}"
-                f"   {med['queued'] / bare_med:6.2f}x bare   (queue hops alone)"
+                f"   {med['queued'] / bare_med:6.2f}x bare   (submit + between tasks)"
             )
             print(f"  bare chord wall              {bare_med:8.4f}   (same shape, no work)")
             print("  target: overhead within 2x of the bare chord")

@@ -2,17 +2,56 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import Engine, create_engine, event, exc, text
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 #: pg_advisory_lock key that serializes concurrent `upgrade head` from many workers.
 _MIGRATION_LOCK = 0x6D65736872616701
+#: A pooled connection idle longer than this is pinged before use (see ping_when_idle).
+PING_AFTER_IDLE_S = 1.0
+
+
+def _ping(dbapi_conn: Any) -> None:
+    """One round trip on a raw DBAPI connection; raises if the server is gone."""
+    cur = dbapi_conn.cursor()
+    try:
+        cur.execute("SELECT 1")
+    finally:
+        cur.close()
+    dbapi_conn.rollback()  # the ping opened a transaction
+
+
+def ping_when_idle(engine: Engine) -> None:
+    """Check a pooled connection is alive before handing it out when it has been idle
+    more than ``PING_AFTER_IDLE_S``; a dead one is replaced (the pool connects anew).
+
+    SQLAlchemy's ``pool_pre_ping`` pings on every checkout: a round trip per transaction,
+    a dozen per job (5 ms of its overhead, measured with ``benchmarks/job_profile.py``).
+    A connection that answered a moment ago is taken on trust; if the server went away in
+    that moment, the statement fails with an OperationalError, which the tasks retry
+    (``worker.tasks.transient_errors``), and the pool drops that connection.
+    """
+
+    @event.listens_for(engine, "checkin")
+    def _checked_in(_dbapi_conn: Any, record: Any) -> None:
+        record.info["idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _checked_out(dbapi_conn: Any, record: Any, _proxy: Any) -> None:
+        since = record.info.get("idle_since")
+        if since is None or time.monotonic() - since <= PING_AFTER_IDLE_S:
+            return  # just connected, or used a moment ago
+        try:
+            _ping(dbapi_conn)
+        except Exception as err:  # the pool retries the checkout with a new connection
+            raise exc.DisconnectionError(f"pooled connection is gone: {err}") from err
 
 
 def make_engine(url: str) -> Engine:
@@ -22,9 +61,9 @@ def make_engine(url: str) -> Engine:
         if path and path != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
-    else:
-        kwargs["pool_pre_ping"] = True
     engine = create_engine(url, **kwargs)
+    if not url.startswith("sqlite"):
+        ping_when_idle(engine)
     if url.startswith("sqlite"):
 
         @event.listens_for(engine, "connect")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import and_, bindparam, delete, func, insert, or_, select, update
+from sqlalchemy import Table, and_, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -21,6 +21,8 @@ from schemas.jobs import JobState
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
 FINISHED = tuple(s.value for s in JobState if s.finished)
+#: the jobs table, for statements that need no ORM (see _update_job)
+JOBS: Table = Job.__table__  # type: ignore[assignment]
 
 
 def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
@@ -125,6 +127,7 @@ def commit_version(
     message: str | None,
     expected_head: uuid.UUID | str | None = "any",
     branch_from: uuid.UUID | None = None,
+    also_record: Sequence[BlobRef] = (),
 ) -> AssetVersion:
     """Insert the asset's next version and move its head to it by compare-and-swap.
 
@@ -134,7 +137,8 @@ def commit_version(
     else :class:`Conflict` — unless ``branch_from`` names a version, which then becomes
     the parent of a version committed beside the head (the head does not move). The asset
     row is locked (``FOR UPDATE`` on PostgreSQL; SQLite serializes writers) so numbers stay
-    gapless and unique.
+    gapless and unique. ``also_record``: more blobs the version refers to (recorded in the
+    same INSERT as the mesh and manifest).
     """
     asset = session.scalars(
         select(Asset).where(Asset.id == asset_id).with_for_update()
@@ -158,7 +162,7 @@ def commit_version(
         or 0
     ) + 1
     mesh, manifest = write_blobs(number, parent.number if parent else None)
-    record_blobs(session, [mesh, manifest])
+    record_blobs(session, [*also_record, mesh, manifest])
     version = AssetVersion(
         asset_id=asset_id,
         number=number,
@@ -264,6 +268,22 @@ def get_job(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> Job:
     return job
 
 
+def _update_job(session: Session, job_id: uuid.UUID, *where: Any, **values: Any) -> int:
+    """``UPDATE jobs SET values WHERE id = job_id AND where``; the row count.
+
+    Issued on the table, not the mapped class: an ORM-enabled UPDATE evaluates its
+    criteria against the session's objects, and costs 0.7 ms more per statement here
+    (a job makes eight). A Job this session has loaded is expired instead, so reading it
+    afterwards loads what the UPDATE wrote. ``where`` and the values' expressions use
+    ``JOBS.c`` columns (an ORM attribute would make the statement ORM-enabled again).
+    """
+    res = session.execute(update(JOBS).where(JOBS.c.id == job_id, *where).values(**values))
+    loaded = session.identity_map.get(session.identity_key(Job, job_id))
+    if loaded is not None:
+        session.expire(loaded)
+    return int(res.rowcount)  # type: ignore[attr-defined]
+
+
 def start_stage(
     session: Session,
     job_id: uuid.UUID,
@@ -277,20 +297,19 @@ def start_stage(
     ``new_attempt`` counts one more delivery of the job's first task (a redelivery after a
     lost worker counts again)."""
     now = utcnow()
-    extra = {"attempts": Job.attempts + 1} if new_attempt else {}
-    res = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status.not_in(FINISHED))
-        .values(
-            **extra,
-            status=JobState.running.value,
-            stage=stage,
-            progress=progress,
-            updated_at=now,
-            started_at=func.coalesce(Job.started_at, now),
-        )
+    extra = {"attempts": JOBS.c.attempts + 1} if new_attempt else {}
+    moved = _update_job(
+        session,
+        job_id,
+        JOBS.c.status.not_in(FINISHED),
+        **extra,
+        status=JobState.running.value,
+        stage=stage,
+        progress=progress,
+        updated_at=now,
+        started_at=func.coalesce(JOBS.c.started_at, now),
     )
-    return bool(res.rowcount)  # type: ignore[attr-defined]
+    return bool(moved)
 
 
 def _merged(old: dict[str, Any] | None, new: dict[str, float]) -> dict[str, float]:
@@ -320,23 +339,24 @@ def add_seconds(
     if tasks:
         values["task_seconds"] = _merged(row.task_seconds, tasks)
     if values:
-        session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow(), **values))
+        _update_job(session, job_id, updated_at=utcnow(), **values)
     return dict(values.get("stage_seconds", row.stage_seconds or {}))
 
 
-def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any]) -> None:
-    session.execute(
-        update(Job)
-        .where(Job.id == job_id)
-        .values(
-            status=JobState.succeeded.value,
-            stage=None,
-            progress=1.0,
-            result=result,
-            error=None,
-            finished_at=utcnow(),
-            updated_at=utcnow(),
-        )
+def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any], **values: Any) -> None:
+    """Mark the job succeeded with its ``result`` (and any other columns given)."""
+    now = utcnow()
+    _update_job(
+        session,
+        job_id,
+        status=JobState.succeeded.value,
+        stage=None,
+        progress=1.0,
+        result=result,
+        error=None,
+        finished_at=now,
+        updated_at=now,
+        **values,
     )
 
 
@@ -349,21 +369,25 @@ def request_cancel(session: Session, job_id: uuid.UUID) -> str:
     if job.status == JobState.queued.value:
         cancel_job(session, job_id)
         return JobState.canceled.value
-    session.execute(
-        update(Job).where(Job.id == job_id).values(cancel_requested=True, updated_at=utcnow())
-    )
-    return job.status
+    status = job.status
+    _update_job(session, job_id, cancel_requested=True, updated_at=utcnow())
+    return status
 
 
 def _end_job(session: Session, job_id: uuid.UUID, state: JobState, **values: Any) -> bool:
     """Move the job to a finished ``state`` unless it already finished; whether it moved."""
     now = utcnow()
-    res = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status.not_in(FINISHED))
-        .values(status=state.value, finished_at=now, updated_at=now, **values)
+    return bool(
+        _update_job(
+            session,
+            job_id,
+            JOBS.c.status.not_in(FINISHED),
+            status=state.value,
+            finished_at=now,
+            updated_at=now,
+            **values,
+        )
     )
-    return bool(res.rowcount)  # type: ignore[attr-defined]
 
 
 def cancel_job(session: Session, job_id: uuid.UUID) -> bool:
@@ -384,13 +408,34 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
     )
 
 
-def lock_unfinished(session: Session, job_id: uuid.UUID) -> bool:
-    """Lock the job's row (``FOR UPDATE``) and say whether it is still unfinished: two
-    finalizers of one job (a redelivered message, a requeue) commit one version between them."""
-    status = session.scalar(select(Job.status).where(Job.id == job_id).with_for_update())
-    if status is None:
+@dataclass(frozen=True)
+class JobSeconds:
+    """A job's seconds so far: compute per stage, wall per task."""
+
+    stages: dict[str, float]
+    tasks: dict[str, float]
+
+    def plus(
+        self, stages: dict[str, float] | None = None, tasks: dict[str, float] | None = None
+    ) -> JobSeconds:
+        """These seconds with more added (summed per stage and per task)."""
+        return JobSeconds(_merged(self.stages, stages or {}), _merged(self.tasks, tasks or {}))
+
+
+def lock_unfinished(session: Session, job_id: uuid.UUID) -> JobSeconds | None:
+    """Lock the job's row (``FOR UPDATE``): its seconds so far while it is unfinished,
+    None once it finished. Two finalizers of one job (a redelivered message, a requeue)
+    commit one version between them: the second waits here, then sees it finished."""
+    row = session.execute(
+        select(Job.status, Job.stage_seconds, Job.task_seconds)
+        .where(Job.id == job_id)
+        .with_for_update()
+    ).one_or_none()
+    if row is None:
         raise NotFound(f"job {job_id} does not exist")
-    return status not in FINISHED
+    if row.status in FINISHED:
+        return None
+    return JobSeconds(dict(row.stage_seconds or {}), dict(row.task_seconds or {}))
 
 
 def planning_jobs(session: Session, since: datetime) -> int:
@@ -414,8 +459,8 @@ def touch_job(session: Session, job_id: uuid.UUID, *, count_attempt: bool = Fals
     """Mark the job as having moved now (a requeue restarts its clock); ``count_attempt``
     counts the requeue as one more delivery (when it does not start from plan, which
     counts its own)."""
-    extra = {"attempts": Job.attempts + 1} if count_attempt else {}
-    session.execute(update(Job).where(Job.id == job_id).values(updated_at=utcnow(), **extra))
+    extra = {"attempts": JOBS.c.attempts + 1} if count_attempt else {}
+    _update_job(session, job_id, updated_at=utcnow(), **extra)
 
 
 def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:
@@ -504,6 +549,11 @@ def claim_parts(
     Rows another transaction has locked are skipped (``FOR UPDATE SKIP LOCKED`` on
     PostgreSQL), and the UPDATE checks again that each part is still takeable, so two
     workers never hold one part. Each claimed part's ``attempts`` goes up by one.
+
+    The ids are selected first and updated after, not in one ``UPDATE … WHERE id IN
+    (SELECT … LIMIT … SKIP LOCKED)``: PostgreSQL may rescan such a subquery for each row,
+    and a rescan skips the rows this statement just updated, so the limit would not hold
+    (tests/integration/test_db.py checks it on PostgreSQL).
     """
     takeable = _takeable(lease_cutoff)
     ids: list[uuid.UUID] = []
@@ -624,6 +674,71 @@ def parts_of(session: Session, job_id: uuid.UUID, batch: int | None = None) -> S
     if batch is not None:
         stmt = stmt.where(Part.batch == batch)
     return session.scalars(stmt.order_by(Part.index)).all()
+
+
+@dataclass(frozen=True)
+class PartState:
+    """What a batch task needs to know of one part."""
+
+    index: int
+    batch: int
+    status: str
+    mesh_key: str | None
+    error: str | None
+    claimed_at: datetime | None
+
+
+@dataclass(frozen=True)
+class JobParts:
+    """A job's state and its parts' states, read together (one statement)."""
+
+    status: str
+    cancel_requested: bool
+    parts: list[PartState]
+
+    @property
+    def progress(self) -> float:
+        """The share of the job's parts no longer open (1.0 for a job without parts)."""
+        if not self.parts:
+            return 1.0
+        return sum(p.status not in OPEN for p in self.parts) / len(self.parts)
+
+
+def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
+    """The job's status and cancel flag and every part's state, in one SELECT (the job
+    LEFT JOIN its parts). NotFound for an unknown job."""
+    rows = session.execute(
+        select(
+            Job.status,
+            Job.cancel_requested,
+            Part.index,
+            Part.batch,
+            Part.status,
+            Part.mesh_key,
+            Part.error,
+            Part.claimed_at,
+        )
+        .select_from(Job)
+        .outerjoin(Part, Part.job_id == Job.id)
+        .where(Job.id == job_id)
+        .order_by(Part.index)
+    ).all()
+    if not rows:
+        raise NotFound(f"job {job_id} does not exist")
+    parts = [
+        PartState(
+            index=int(index),
+            batch=int(batch),
+            status=status,
+            mesh_key=mesh_key,
+            error=error,
+            claimed_at=claimed_at,
+        )
+        for _, _, index, batch, status, mesh_key, error, claimed_at in rows
+        if index is not None
+    ]
+    status, cancel_requested = rows[0][0], bool(rows[0][1])
+    return JobParts(status=status, cancel_requested=cancel_requested, parts=parts)
 
 
 def generation_progress(session: Session, job_id: uuid.UUID) -> float:

@@ -12,9 +12,10 @@ import json
 import logging
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import cached_property, partial
+from functools import cached_property
 from typing import Any, TypeVar
 
 import numpy as np
@@ -416,13 +417,15 @@ def generate_batch(
             fill=fill or not own,
         )
 
-    def own_batch(s: Any) -> tuple[dict[str, Any] | None, bool]:
-        return _own_batch(s, job_id, batch, started, utcnow() - lease)
+    def settle(
+        s: Any, stages: dict[str, float] | None = None
+    ) -> tuple[dict[str, Any] | None, bool, float]:
+        return _settle(s, job_id, batch, started, utcnow() - lease, stages)
 
     claim = uuid.uuid4()
     with rt.db.session() as s:
         job = repo.get_job(s, job_id)
-        stopped = _stopped(s, job, batch)
+        stopped = _stopped(s, job_id, job.status, job.cancel_requested, batch)
         if stopped is not None:
             return stopped
         request = _request(job.kind, job.request)
@@ -430,21 +433,23 @@ def generate_batch(
         pool = pool_key(gen_name, gen_config)
         limit = request.batch_size
         claimed = claim_more(s, claim)
+        wait = fill and _worth_waiting(rt, s, claimed, limit)
     flushed = False
     while True:
-        if fill and claimed and len(claimed) < limit and not flushed:
+        if wait and not flushed:  # other jobs' parts are about to arrive: wait once
             flushed = True
-            more = partial(claim_more, claim=claim, own=False, room=limit - len(claimed))
-            claimed += _flush_wait(rt, more)
+            time.sleep(rt.settings.batch_flush_s)
+            with rt.db.session() as s:
+                claimed += claim_more(s, claim, own=False, room=limit - len(claimed))
         if claimed:
-            progress, (result, takeable) = _generate_claimed(
-                rt, claim, claimed, gen_name, gen_config, gen_seed, then=own_batch
+            result, takeable, progress = _generate_claimed(
+                rt, claim, claimed, gen_name, gen_config, gen_seed, own_job=job_id, settle=settle
             )
-            if on_progress is not None and job_id in progress:
-                on_progress(Stage.generate, progress[job_id])
+            if on_progress is not None:
+                on_progress(Stage.generate, progress)
         else:
             with rt.db.session() as s:
-                result, takeable = own_batch(s)
+                result, takeable, _ = settle(s)
         if result is not None:
             return result
         if not takeable:  # another worker generates them now: wait for it (or its lease)
@@ -452,40 +457,58 @@ def generate_batch(
         claim = uuid.uuid4()
         with rt.db.session() as s:
             claimed = claim_more(s, claim)
+            wait = fill and not flushed and _worth_waiting(rt, s, claimed, limit)
 
 
-def _stopped(s: Any, job: Any, batch: int) -> dict[str, Any] | None:
+def _stopped(
+    s: Any, job_id: uuid.UUID, status: str, cancel_requested: bool, batch: int
+) -> dict[str, Any] | None:
     """The batch task's result when its job finished (``skipped``) or is to stop
     (``canceled``, which this marks), else None: generate on."""
-    if JobState(job.status).finished:
+    if JobState(status).finished:
         return {"batch": batch, "status": "skipped", "parts": []}
-    if job.cancel_requested:
-        repo.cancel_job(s, job.id)
+    if cancel_requested:
+        repo.cancel_job(s, job_id)
         return {"batch": batch, "status": "canceled", "parts": []}
     return None
 
 
-def _own_batch(
-    s: Any, job_id: uuid.UUID, batch: int, started: float | None, lease_cutoff: Any
-) -> tuple[dict[str, Any] | None, bool]:
-    """Where the job's batch stands: (the task's result once no part is open — or the
-    job finished or was canceled —, else None; whether an open part may be taken now)."""
-    stopped = _stopped(s, repo.get_job(s, job_id), batch)
+def _settle(
+    s: Any,
+    job_id: uuid.UUID,
+    batch: int,
+    started: float | None,
+    lease_cutoff: Any,
+    stages: dict[str, float] | None = None,
+) -> tuple[dict[str, Any] | None, bool, float]:
+    """Where the job's batch stands, and the job's ``stages`` seconds (a generator call's
+    share), its progress and — once the batch is closed — the task's seconds written in
+    one UPDATE. Returns (the task's result once no part of the batch is open, or the job
+    finished or was canceled, else None; whether an open part may be taken now; the job's
+    generation progress). Reads the job and its parts in one statement."""
+    state = repo.job_parts(s, job_id)
+    stopped = _stopped(s, job_id, state.status, state.cancel_requested, batch)
     if stopped is not None:
-        return stopped, False
-    rows = repo.parts_of(s, job_id, batch)
+        if stages:
+            repo.add_seconds(s, job_id, stages=stages)
+        return stopped, False, state.progress
+    rows = [p for p in state.parts if p.batch == batch]
     open_parts = [p for p in rows if p.status in repo.OPEN]
+    result: dict[str, Any] | None = None
+    tasks: dict[str, float] | None = None
     if not open_parts:
-        repo.add_seconds(s, job_id, tasks={"generate": _since(started)})
-        return _batch_result(
+        tasks = {"generate": _since(started)}
+        result = _batch_result(
             batch,
             {p.index: {"status": p.status, "mesh_key": p.mesh_key, "error": p.error} for p in rows},
-        ), False
+        )
+    if stages or tasks:
+        repo.add_seconds(s, job_id, stages=stages, tasks=tasks, progress=state.progress)
     takeable = any(
         p.status == "pending" or _aware(p.claimed_at or lease_cutoff) < lease_cutoff
         for p in open_parts
     )
-    return None, takeable
+    return result, takeable, state.progress
 
 
 def _aware(t: Any) -> Any:
@@ -495,53 +518,74 @@ def _aware(t: Any) -> Any:
     return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
-def _flush_wait(
-    rt: Runtime, claim_more: Callable[[Any], list[repo.ClaimedPart]]
-) -> list[repo.ClaimedPart]:
-    """Wait ``batch_flush_s`` when jobs are being planned now (their parts are about to
-    arrive), then ``claim_more(session)``; nothing when no job is being planned."""
+def _worth_waiting(rt: Runtime, s: Any, claimed: list[repo.ClaimedPart], limit: int) -> bool:
+    """Whether a call that is not full should wait ``batch_flush_s`` for more parts: when
+    jobs are being planned now (their parts are about to arrive). Asked in the claim's
+    own transaction."""
     from datetime import timedelta
 
     from storage.models import utcnow
 
-    if rt.settings.batch_flush_s <= 0:
-        return []
+    if not claimed or len(claimed) >= limit or rt.settings.batch_flush_s <= 0:
+        return False
     recent = utcnow() - timedelta(seconds=max(rt.settings.part_lease_s, 10.0))
-    with rt.db.session() as s:
-        if not repo.planning_jobs(s, recent):
-            return []
-    time.sleep(rt.settings.batch_flush_s)
-    with rt.db.session() as s:
-        return claim_more(s)
+    return repo.planning_jobs(s, recent) > 0
 
 
-class _LeaseRenewal:
-    """Renews a claim's lease from a thread every third of the lease while the generator
-    runs (a killed worker stops renewing, and its parts are taken over)."""
+class _LeaseRenewer:
+    """Renews the leases of the claims this process holds, every third of the lease, from
+    one thread (a killed worker stops renewing, and its parts are taken over). One thread
+    per process, started on first use and after a fork, instead of one per generator call
+    (starting and joining a thread cost 1 ms per call)."""
 
-    def __init__(self, rt: Runtime, claim: uuid.UUID) -> None:
+    def __init__(self) -> None:
         import threading
 
-        self.rt, self.claim = rt, claim
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="meshrag-lease", daemon=True)
+        self.lock = threading.Lock()
+        self.wake = threading.Event()
+        self.held: dict[uuid.UUID, tuple[Runtime, float]] = {}  # claim -> (rt, next due)
+        self.pid: int | None = None
+
+    @contextmanager
+    def hold(self, rt: Runtime, claim: uuid.UUID) -> Iterator[None]:
+        """Keep ``claim``'s lease renewed while the block runs."""
+        with self.lock:
+            self._ensure_thread()
+            self.held[claim] = (rt, time.monotonic() + rt.settings.part_lease_s / 3)
+        self.wake.set()
+        try:
+            yield
+        finally:
+            with self.lock:
+                self.held.pop(claim, None)
+
+    def _ensure_thread(self) -> None:
+        import os
+        import threading
+
+        if self.pid != os.getpid():  # not started yet, or this is a forked child
+            self.pid = os.getpid()
+            threading.Thread(target=self._run, name="meshrag-lease", daemon=True).start()
 
     def _run(self) -> None:
-        interval = self.rt.settings.part_lease_s / 3
-        while not self.stop.wait(interval):
-            try:
-                with self.rt.db.session() as s:
-                    repo.renew_claim(s, self.claim)
-            except Exception:  # the next renewal tries again; the lease is 3 intervals
-                log.warning("could not renew claim %s", self.claim, exc_info=True)
+        while True:
+            with self.lock:
+                now = time.monotonic()
+                due = [(c, rt) for c, (rt, t) in self.held.items() if t <= now]
+                for claim, rt in due:
+                    self.held[claim] = (rt, now + rt.settings.part_lease_s / 3)
+                wait = min((t for _, t in self.held.values()), default=now + 60.0) - now
+            for claim, rt in due:
+                try:
+                    with rt.db.session() as s:
+                        repo.renew_claim(s, claim)
+                except Exception:  # the next renewal tries again; the lease is 3 intervals
+                    log.warning("could not renew claim %s", claim, exc_info=True)
+            self.wake.wait(max(0.0, wait))
+            self.wake.clear()
 
-    def __enter__(self) -> _LeaseRenewal:
-        self.thread.start()
-        return self
 
-    def __exit__(self, *_: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=5)
+_renewer = _LeaseRenewer()
 
 
 def _generate_claimed(
@@ -551,13 +595,17 @@ def _generate_claimed(
     gen_name: str,
     gen_config: dict[str, Any],
     gen_seed: int,
-    then: Callable[[Any], T],
-) -> tuple[dict[uuid.UUID, float], T]:
+    *,
+    own_job: uuid.UUID,
+    settle: Callable[[Any, dict[str, float] | None], T],
+) -> T:
     """One generator call on the claimed parts (of one or several jobs), results written
-    to each part's row; every job in the call gets its share of the seconds. Returns each
-    job's generation progress and what ``then(session)`` returns, called in the same
-    transaction after the writes. The claim is given back if this fails before the
-    results are written."""
+    to each part's row; every job in the call gets its share of the seconds and its
+    progress. ``own_job`` (the task's job, in the call or not) is left to
+    ``settle(session, its seconds or None)``, called in the same transaction after the
+    writes; its value is returned. The jobs' rows are locked in one order (by id), so two
+    workers whose calls share jobs do not deadlock. The claim is given back if this fails
+    before the results are written."""
     from collections import Counter
 
     from worker.pipeline.assemble import mesh_to_ply
@@ -587,7 +635,7 @@ def _generate_claimed(
             seeds = [p.seed if p.seed is not None else gen_seed + p.index for p in todo]
             batch_error = ""
             t0 = time.perf_counter()
-            with _LeaseRenewal(rt, claim):
+            with _renewer.hold(rt, claim):
                 try:
                     outcomes = generator.generate(clouds, seeds)
                 except Exception as exc:  # a generator that breaks its contract
@@ -631,15 +679,19 @@ def _generate_claimed(
                 update["seconds"] = seconds / len(todo)
                 updates[(p.job_id, p.index)] = update
         share = Counter(p.job_id for p in todo)
-        progress: dict[uuid.UUID, float] = {}
+        after: T | None = None
         with rt.db.session() as s:
             repo.record_blobs(s, blobs)
             repo.finish_claimed(s, claim, updates)
-            for job in sorted({p.job_id for p in claimed}, key=str):
-                progress[job] = repo.generation_progress(s, job)
-                stages = {Stage.generate.value: seconds * share[job] / len(todo)} if todo else None
-                repo.add_seconds(s, job, stages=stages, progress=progress[job])
-            after = then(s)
+            for job in sorted({p.job_id for p in claimed} | {own_job}, key=str):
+                stages = (
+                    {Stage.generate.value: seconds * share[job] / len(todo)} if share[job] else None
+                )
+                if job == own_job:
+                    after = settle(s, stages)
+                else:
+                    progress = repo.generation_progress(s, job)
+                    repo.add_seconds(s, job, stages=stages, progress=progress)
     except BaseException:
         try:
             with rt.db.session() as s:
@@ -647,7 +699,8 @@ def _generate_claimed(
         except Exception:  # the lease runs out instead
             log.warning("could not release claim %s", claim, exc_info=True)
         raise
-    return progress, after
+    assert after is not None
+    return after
 
 
 def _batch_result(batch: int, updates: dict[int, dict[str, Any]]) -> dict[str, Any]:
@@ -851,7 +904,8 @@ def finalize(
     }
     with rt.db.session() as s:
         # a second finalizer of this job (redelivered, requeued) waits here, then stops
-        if not repo.lock_unfinished(s, job_id):
+        so_far = repo.lock_unfinished(s, job_id)
+        if so_far is None:
             done = repo.get_job(s, job_id).result
             return JobResult.model_validate(done) if done else None
         stats = {
@@ -865,7 +919,6 @@ def finalize(
         }
         if edit is not None:
             stats.update(kept_parts=len(kept), new_parts=len(manifests) - len(kept))
-        repo.record_blobs(s, [m.mesh for m in manifests if m.pruned_faces])
         version = repo.commit_version(
             s,
             asset_id=asset_id,
@@ -876,15 +929,14 @@ def finalize(
             # an edit commits only onto its base (compare-and-swap), or beside it (branch)
             expected_head=base_id if isinstance(request, EditRequest) else "any",
             branch_from=base_id if isinstance(request, EditRequest) and request.branch else None,
+            also_record=[m.mesh for m in manifests if m.pruned_faces],
         )
         parent = s.get(type(version), version.parent_id) if version.parent_id else None
         t_store = time.perf_counter() - t0
-        all_stages = repo.add_seconds(
-            s,
-            job_id,
-            stages={**stage_seconds, Stage.store: t_store},
-            tasks={"finalize": _since(started)},
+        seconds = so_far.plus(
+            stages={**stage_seconds, Stage.store: t_store}, tasks={"finalize": _since(started)}
         )
+        all_stages = seconds.stages
         result = JobResult(
             asset_id=asset_id,
             version=version.number,
@@ -897,7 +949,13 @@ def finalize(
             vertices=vertices_total,
             stage_seconds=all_stages,
         )
-        repo.finish_job(s, job_id, result.model_dump(mode="json"))
+        repo.finish_job(
+            s,
+            job_id,
+            result.model_dump(mode="json"),
+            stage_seconds=seconds.stages,
+            task_seconds=seconds.tasks,
+        )
     if on_progress is not None:
         on_progress(Stage.store, 1.0)
     return result

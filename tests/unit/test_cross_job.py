@@ -4,6 +4,7 @@ over when its lease runs out, and a job is finalized into exactly one version.""
 
 from __future__ import annotations
 
+import time
 import uuid
 from datetime import timedelta
 from pathlib import Path
@@ -280,3 +281,92 @@ def test_a_reaped_job_resumes_at_finalize_once_every_part_is_generated(
     with rt.db.session() as s:
         repo.add_parts(s, other, [])
     assert service.resume_with(rt, other) == "plan"  # no parts: planning was lost
+
+
+def test_a_long_generator_call_keeps_its_lease(
+    client: Client, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """While a call runs past its lease, the process's renewer keeps the claim fresh:
+    another worker does not take the parts over, and the call's results are written."""
+    monkeypatch.setenv("MESHRAG_PART_LEASE_S", "0.3")
+    rt = Runtime(Settings.from_env())
+    (job,) = planned_jobs(Client(rt.settings), tmp_path, 1)
+    from worker.pipeline.generate import GENERATORS
+
+    generator = GENERATORS.cached("standin", {"seconds_per_call": 0.001})
+    real = generator.generate
+    stolen: list[int] = []
+
+    def slow(batch: list[PointCloud], seeds: list[int]) -> object:
+        time.sleep(1.0)  # more than three lease lengths
+        with rt.db.session() as s:  # a second worker, looking for takeable parts now
+            stolen.extend(
+                p.index
+                for p in repo.claim_parts(
+                    s,
+                    job_id=job,
+                    batch=0,
+                    pool=None,
+                    limit=8,
+                    claim=uuid.uuid4(),
+                    worker="other",
+                    lease_cutoff=utcnow() - timedelta(seconds=0.3),
+                    fill=False,
+                )
+            )
+        return real(batch, seeds)
+
+    monkeypatch.setattr(generator, "generate", slow)
+    result = service.generate_batch(rt, job, 0, fill=False)
+    assert stolen == []
+    assert result["status"] == "done"
+    with rt.db.session() as s:
+        assert all(p.attempts == 1 and p.status == "done" for p in repo.parts_of(s, job))
+
+
+def test_a_call_that_is_not_full_waits_once_for_a_job_being_planned(
+    client: Client, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Job A's 3 parts do not fill a batch of 8 and job B is being segmented: the call
+    waits ``batch_flush_s`` once, then takes B's parts too (one call, 6 parts). With no
+    job being planned it does not wait at all."""
+    monkeypatch.setenv("MESHRAG_CROSS_JOB", "1")
+    rt = Runtime(Settings.from_env())
+    c = Client(rt.settings)
+    (a,) = planned_jobs(c, tmp_path / "a", 1)
+    path = tmp_path / "b.ply"
+    path.write_bytes(write_ply(three_spheres(7)))
+    b_request = GenerateRequest(
+        prompt=c.upload_prompt(path),
+        segmenter="convex",
+        segmenter_config={"concavity": 0.5},
+        generator="standin",
+        generator_config={"seconds_per_call": 0.001},
+        batch_size=8,
+        seed=70,
+    )
+    b, _ = c._insert_job(b_request)
+    with rt.db.session() as s:
+        repo.start_stage(s, b, "segment")
+    waits: list[float] = []
+    real_sleep = time.sleep
+
+    def sleep(seconds: float) -> None:
+        if seconds != rt.settings.batch_flush_s:  # the standin generator's own sleep
+            real_sleep(seconds)
+            return
+        waits.append(seconds)
+        if len(waits) == 1:  # B's plan finishes while A's call waits
+            assert service.plan(rt, b) == [0]
+
+    monkeypatch.setattr(service.time, "sleep", sleep)
+    result = service.generate_batch(rt, a, 0)
+    assert waits == [rt.settings.batch_flush_s]
+    assert result["status"] == "done"
+    calls = claims(rt, [a, b])
+    assert sorted(len(parts) for parts in calls.values()) == [6]
+    # nothing being planned now: the next job's call does not wait
+    (d,) = planned_jobs(c, tmp_path / "d", 1)
+    waits.clear()
+    assert service.generate_batch(rt, d, 0)["status"] == "done"
+    assert waits == []

@@ -83,3 +83,25 @@ def test_failed_never_overrides_succeeded(db: Database) -> None:
         assert not repo.fail_job(s, jid, ErrorInfo(code=ErrorCode.internal, message="late"))
         assert repo.get_job(s, jid).status == JobState.succeeded
         assert not repo.start_stage(s, jid, "generate")
+
+
+def test_a_job_loaded_before_an_update_reads_what_the_update_wrote(db: Database) -> None:
+    """Job UPDATEs go to the table (no ORM evaluation); a Job the session already holds
+    is expired by them, so the same session never reads stale columns."""
+    with db.session() as s:
+        job, _ = repo.create_job(
+            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=5
+        )
+        jid = job.id
+    with db.session() as s:
+        job = repo.get_job(s, jid)
+        assert job.status == JobState.queued and job.attempts == 0
+        assert repo.start_stage(s, jid, "load", new_attempt=True)
+        assert (job.status, job.stage, job.attempts) == (JobState.running, "load", 1)
+        assert job.started_at is not None
+        repo.add_seconds(s, jid, stages={"load": 0.5}, tasks={"plan": 1.0})
+        assert job.stage_seconds == {"load": 0.5} and job.task_seconds == {"plan": 1.0}
+        repo.request_cancel(s, jid)
+        assert job.cancel_requested
+        assert repo.cancel_job(s, jid)
+        assert job.status == JobState.canceled and job.finished_at is not None

@@ -1,0 +1,163 @@
+"""The engine's liveness check on real PostgreSQL: a pooled connection idle past
+``PING_AFTER_IDLE_S`` whose server side was killed is replaced before use, and one used a
+moment ago is not pinged (a round trip per transaction saved)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+from sqlalchemy import create_engine, text
+
+from storage import db as dbmod
+from storage.db import Database
+from tests.integration.conftest import PG_ADMIN
+
+pytestmark = pytest.mark.integration
+
+
+def _backend_pid(database: Database) -> int:
+    with database.session() as s:
+        return int(s.execute(text("SELECT pg_backend_pid()")).scalar_one())
+
+
+def test_recently_used_connection_is_not_pinged(
+    pg_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pings: list[Any] = []
+    real = dbmod._ping
+
+    def counting(conn: Any) -> None:
+        pings.append(conn)
+        real(conn)
+
+    monkeypatch.setattr(dbmod, "_ping", counting)
+    monkeypatch.setattr(dbmod, "PING_AFTER_IDLE_S", 0.3)
+    database = Database(pg_url)
+    try:
+        first = _backend_pid(database)
+        for _ in range(5):
+            assert _backend_pid(database) == first  # the same pooled connection each time
+        assert pings == []
+        time.sleep(dbmod.PING_AFTER_IDLE_S + 0.1)
+        assert _backend_pid(database) == first
+        assert len(pings) == 1  # idle past the threshold: pinged once, found alive
+    finally:
+        database.dispose()
+
+
+def test_idle_connection_killed_server_side_is_replaced(
+    pg_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(dbmod, "PING_AFTER_IDLE_S", 0.2)
+    database = Database(pg_url)
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    try:
+        first = _backend_pid(database)
+        with admin.connect() as c:
+            c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": first})
+        time.sleep(0.4)  # idle past the threshold: the next checkout pings, finds it dead
+        second = _backend_pid(database)  # no error reaches the caller
+        assert second != first
+    finally:
+        database.dispose()
+        admin.dispose()
+
+
+def test_killed_connection_used_at_once_fails_transiently_then_recovers(pg_url: str) -> None:
+    """Within the trust window the dead connection is handed out: the statement fails with
+    OperationalError (a transient error the tasks retry), and the next transaction works."""
+    import sqlalchemy.exc
+
+    from worker.tasks import transient_errors
+
+    database = Database(pg_url)
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    try:
+        first = _backend_pid(database)
+        with admin.connect() as c:
+            c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": first})
+        with pytest.raises(sqlalchemy.exc.OperationalError) as info:
+            _backend_pid(database)
+        assert isinstance(info.value, transient_errors())
+        assert _backend_pid(database) != first
+    finally:
+        database.dispose()
+        admin.dispose()
+
+
+def _job_with_parts(database: Database, n: int, pool: str) -> Any:
+    from storage import repo
+
+    with database.session() as s:
+        job, _ = repo.create_job(
+            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=5
+        )
+        repo.start_stage(s, job.id, "generate")
+        repo.add_parts(
+            s,
+            job.id,
+            [
+                {
+                    "index": i,
+                    "batch": i // 4,
+                    "segment": i,
+                    "point_count": 10,
+                    "points_key": "k",
+                    "pool": pool,
+                    "seed": i,
+                }
+                for i in range(n)
+            ],
+        )
+        return job.id
+
+
+def test_claims_on_postgres_respect_the_limit_and_skip_locked_rows(own_pg_url: str) -> None:
+    """Two transactions claim at once: each gets at most ``limit`` parts, own batch
+    first, and no part is held by both (the second skips the rows the first locked)."""
+    import uuid
+    from datetime import timedelta
+
+    from storage import repo
+    from storage.models import utcnow
+
+    database = Database(own_pg_url)
+    database.migrate()
+    try:
+        a = _job_with_parts(database, 8, "p")
+        b = _job_with_parts(database, 8, "p")
+        cutoff = utcnow() - timedelta(seconds=60)
+
+        def claim(s: Any, job: Any, batch: int, limit: int) -> list[Any]:
+            return repo.claim_parts(
+                s,
+                job_id=job,
+                batch=batch,
+                pool="p",
+                limit=limit,
+                claim=uuid.uuid4(),
+                worker="w",
+                lease_cutoff=cutoff,
+                fill=True,
+            )
+
+        with database.session() as s1:
+            first = claim(s1, a, 0, 6)  # batch 0 of a (4 parts), then 2 more of the pool
+            assert [(p.job_id, p.index) for p in first[:4]] == [(a, i) for i in range(4)]
+            assert len(first) == 6
+            with database.session() as s2:  # while s1 still holds its row locks
+                second = claim(s2, b, 0, 6)
+        held1 = {(p.job_id, p.index) for p in first}
+        held2 = {(p.job_id, p.index) for p in second}
+        assert len(second) == 6 and not held1 & held2
+        assert {(b, i) for i in range(4)} <= held2
+        with database.session() as s:
+            rows = s.execute(
+                text("SELECT count(*) FROM parts WHERE status = 'claimed'")
+            ).scalar_one()
+            assert rows == 12
+            assert all(p.attempts == 1 for p in [*first, *second])
+    finally:
+        database.dispose()
