@@ -13,7 +13,7 @@ from typing import Any
 
 from sqlalchemy import Table, and_, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, aliased
 
 from schemas.blobs import BlobRef
 from schemas.errors import Conflict, ErrorInfo, InvalidRequest, NotFound
@@ -319,28 +319,48 @@ def _merged(old: dict[str, Any] | None, new: dict[str, float]) -> dict[str, floa
     return out
 
 
+@dataclass(frozen=True)
+class JobSeconds:
+    """A job's seconds so far: compute per stage, wall per task."""
+
+    stages: dict[str, float]
+    tasks: dict[str, float]
+
+    def plus(
+        self, stages: dict[str, float] | None = None, tasks: dict[str, float] | None = None
+    ) -> JobSeconds:
+        """These seconds with more added (summed per stage and per task)."""
+        return JobSeconds(_merged(self.stages, stages or {}), _merged(self.tasks, tasks or {}))
+
+
 def add_seconds(
     session: Session,
     job_id: uuid.UUID,
     stages: dict[str, float] | None = None,
     tasks: dict[str, float] | None = None,
+    *,
+    base: JobSeconds | None = None,
     **values: Any,
 ) -> dict[str, float]:
     """Add compute seconds per stage and wall seconds per task (summed over batches), and
-    set any other job columns given, in one locked read and one UPDATE. Returns the
-    job's stage seconds after the addition."""
-    row = session.execute(
-        select(Job.stage_seconds, Job.task_seconds).where(Job.id == job_id).with_for_update()
-    ).one_or_none()
-    if row is None:
-        raise NotFound(f"job {job_id} does not exist")
+    set any other job columns given, in one locked read and one UPDATE. ``base``: the
+    job's seconds as this transaction already read them with the row locked
+    (:func:`job_parts` with ``lock``), which saves the read. Returns the job's stage
+    seconds after the addition."""
+    if base is None:
+        row = session.execute(
+            select(Job.stage_seconds, Job.task_seconds).where(Job.id == job_id).with_for_update()
+        ).one_or_none()
+        if row is None:
+            raise NotFound(f"job {job_id} does not exist")
+        base = JobSeconds(dict(row.stage_seconds or {}), dict(row.task_seconds or {}))
     if stages:
-        values["stage_seconds"] = _merged(row.stage_seconds, stages)
+        values["stage_seconds"] = _merged(base.stages, stages)
     if tasks:
-        values["task_seconds"] = _merged(row.task_seconds, tasks)
+        values["task_seconds"] = _merged(base.tasks, tasks)
     if values:
         _update_job(session, job_id, updated_at=utcnow(), **values)
-    return dict(values.get("stage_seconds", row.stage_seconds or {}))
+    return dict(values.get("stage_seconds", base.stages))
 
 
 def finish_job(session: Session, job_id: uuid.UUID, result: dict[str, Any], **values: Any) -> None:
@@ -406,20 +426,6 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
             )
         ).all()
     )
-
-
-@dataclass(frozen=True)
-class JobSeconds:
-    """A job's seconds so far: compute per stage, wall per task."""
-
-    stages: dict[str, float]
-    tasks: dict[str, float]
-
-    def plus(
-        self, stages: dict[str, float] | None = None, tasks: dict[str, float] | None = None
-    ) -> JobSeconds:
-        """These seconds with more added (summed per stage and per task)."""
-        return JobSeconds(_merged(self.stages, stages or {}), _merged(self.tasks, tasks or {}))
 
 
 def lock_unfinished(session: Session, job_id: uuid.UUID) -> JobSeconds | None:
@@ -550,65 +556,68 @@ def claim_parts(
     PostgreSQL), and the UPDATE checks again that each part is still takeable, so two
     workers never hold one part. Each claimed part's ``attempts`` goes up by one.
 
-    The ids are selected first and updated after, not in one ``UPDATE … WHERE id IN
-    (SELECT … LIMIT … SKIP LOCKED)``: PostgreSQL may rescan such a subquery for each row,
-    and a rescan skips the rows this statement just updated, so the limit would not hold
-    (tests/integration/test_db.py checks it on PostgreSQL).
+    One statement per source: ``WITH picked AS MATERIALIZED (SELECT … LIMIT … FOR UPDATE
+    SKIP LOCKED) UPDATE … WHERE id IN (SELECT id FROM picked) RETURNING …``. The CTE must
+    be materialized: as a plain ``IN (SELECT … LIMIT … SKIP LOCKED)`` PostgreSQL may rescan
+    the subquery, each rescan skipping the rows the statement has just updated, and the
+    limit would not hold (tests/integration/test_db.py checks it on PostgreSQL).
     """
     takeable = _takeable(lease_cutoff)
-    ids: list[uuid.UUID] = []
+    now = utcnow()
+
+    def take(picked: Any) -> list[ClaimedPart]:
+        chosen = picked.cte("picked").prefix_with("MATERIALIZED", dialect="postgresql")
+        rows = session.execute(
+            update(Part)
+            .where(Part.id.in_(select(chosen.c.id)), takeable)
+            .values(
+                status=CLAIMED,
+                claim=claim,
+                claimed_by=worker,
+                claimed_at=now,
+                attempts=Part.attempts + 1,
+                updated_at=now,
+            )
+            .returning(
+                Part.job_id, Part.index, Part.segment, Part.points_key, Part.seed, Part.attempts
+            )
+        ).all()
+        return [
+            ClaimedPart(
+                job_id=job,
+                index=int(index),
+                segment=int(segment),
+                points_key=str(points_key),
+                seed=None if seed is None else int(seed),
+                attempts=int(attempts),
+            )
+            for job, index, segment, points_key, seed, attempts in rows
+        ]
+
+    out: list[ClaimedPart] = []
     if batch is not None:
-        own = (
+        out += take(
             select(Part.id)
             .where(Part.job_id == job_id, Part.batch == batch, takeable)
             .order_by(Part.index)
             .limit(limit)
             .with_for_update(skip_locked=True)
         )
-        ids += session.scalars(own).all()
-    if fill and pool is not None and len(ids) < limit:
-        others = (
+    if fill and pool is not None and len(out) < limit:
+        # the parts just taken are claimed now (this transaction sees it), so not takeable
+        out += take(
             select(Part.id)
             .join(Job, Job.id == Part.job_id)
             .where(
                 Part.pool == pool,
                 takeable,
-                *([Part.id.not_in(ids)] if ids else []),
                 Job.status.not_in(FINISHED),
                 Job.cancel_requested.is_(False),
             )
             .order_by(Job.priority, Job.created_at, Part.job_id, Part.index)
-            .limit(limit - len(ids))
+            .limit(limit - len(out))
             .with_for_update(of=Part, skip_locked=True)
         )
-        ids += session.scalars(others).all()
-    if not ids:
-        return []
-    now = utcnow()
-    rows = session.execute(
-        update(Part)
-        .where(Part.id.in_(ids), takeable)
-        .values(
-            status=CLAIMED,
-            claim=claim,
-            claimed_by=worker,
-            claimed_at=now,
-            attempts=Part.attempts + 1,
-            updated_at=now,
-        )
-        .returning(Part.job_id, Part.index, Part.segment, Part.points_key, Part.seed, Part.attempts)
-    ).all()
-    out = [
-        ClaimedPart(
-            job_id=job,
-            index=int(index),
-            segment=int(segment),
-            points_key=str(points_key),
-            seed=None if seed is None else int(seed),
-            attempts=int(attempts),
-        )
-        for job, index, segment, points_key, seed, attempts in rows
-    ]
     return sorted(out, key=lambda p: (p.job_id != job_id, str(p.job_id), p.index))
 
 
@@ -695,6 +704,7 @@ class JobParts:
     status: str
     cancel_requested: bool
     parts: list[PartState]
+    seconds: JobSeconds
 
     @property
     def progress(self) -> float:
@@ -704,13 +714,17 @@ class JobParts:
         return sum(p.status not in OPEN for p in self.parts) / len(self.parts)
 
 
-def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
-    """The job's status and cancel flag and every part's state, in one SELECT (the job
-    LEFT JOIN its parts). NotFound for an unknown job."""
-    rows = session.execute(
+def job_parts(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> JobParts:
+    """The job's status, cancel flag and seconds, and every part's state, in one SELECT
+    (the job LEFT JOIN its parts); ``lock`` locks the job's row (``FOR UPDATE OF jobs``),
+    so the seconds can be added to without reading them again. NotFound for an unknown
+    job."""
+    stmt = (
         select(
             Job.status,
             Job.cancel_requested,
+            Job.stage_seconds,
+            Job.task_seconds,
             Part.index,
             Part.batch,
             Part.status,
@@ -722,7 +736,8 @@ def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
         .outerjoin(Part, Part.job_id == Job.id)
         .where(Job.id == job_id)
         .order_by(Part.index)
-    ).all()
+    )
+    rows = session.execute(stmt.with_for_update(of=Job) if lock else stmt).all()
     if not rows:
         raise NotFound(f"job {job_id} does not exist")
     parts = [
@@ -734,11 +749,40 @@ def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
             error=error,
             claimed_at=claimed_at,
         )
-        for _, _, index, batch, status, mesh_key, error, claimed_at in rows
+        for *_, index, batch, status, mesh_key, error, claimed_at in rows
         if index is not None
     ]
-    status, cancel_requested = rows[0][0], bool(rows[0][1])
-    return JobParts(status=status, cancel_requested=cancel_requested, parts=parts)
+    first = rows[0]
+    return JobParts(
+        status=first[0],
+        cancel_requested=bool(first[1]),
+        parts=parts,
+        seconds=JobSeconds(dict(first[2] or {}), dict(first[3] or {})),
+    )
+
+
+def parts_with_refs(
+    session: Session, job_id: uuid.UUID
+) -> tuple[Sequence[Part], dict[str, BlobRef]]:
+    """The job's parts by index, and the refs of the blobs they name (their meshes, the
+    segmentation their points are in), in one SELECT (parts LEFT JOIN blobs twice)."""
+    mesh, points = aliased(Blob), aliased(Blob)
+    rows = session.execute(
+        select(Part, mesh.size, mesh.media_type, points.size, points.media_type)
+        .outerjoin(mesh, mesh.key == Part.mesh_key)
+        .outerjoin(points, points.key == Part.points_key)
+        .where(Part.job_id == job_id)
+        .order_by(Part.index)
+    ).all()
+    refs: dict[str, BlobRef] = {}
+    for part, mesh_size, mesh_type, points_size, points_type in rows:
+        if part.mesh_key and mesh_size is not None:
+            refs[part.mesh_key] = BlobRef(key=part.mesh_key, size=mesh_size, media_type=mesh_type)
+        if part.points_key and points_size is not None:
+            refs[part.points_key] = BlobRef(
+                key=part.points_key, size=points_size, media_type=points_type
+            )
+    return [r[0] for r in rows], refs
 
 
 def generation_progress(session: Session, job_id: uuid.UUID) -> float:

@@ -485,12 +485,12 @@ def _settle(
     share), its progress and — once the batch is closed — the task's seconds written in
     one UPDATE. Returns (the task's result once no part of the batch is open, or the job
     finished or was canceled, else None; whether an open part may be taken now; the job's
-    generation progress). Reads the job and its parts in one statement."""
-    state = repo.job_parts(s, job_id)
+    generation progress). Reads the job (locked) and its parts in one statement."""
+    state = repo.job_parts(s, job_id, lock=True)
     stopped = _stopped(s, job_id, state.status, state.cancel_requested, batch)
     if stopped is not None:
         if stages:
-            repo.add_seconds(s, job_id, stages=stages)
+            repo.add_seconds(s, job_id, stages=stages, base=state.seconds)
         return stopped, False, state.progress
     rows = [p for p in state.parts if p.batch == batch]
     open_parts = [p for p in rows if p.status in repo.OPEN]
@@ -503,7 +503,9 @@ def _settle(
             {p.index: {"status": p.status, "mesh_key": p.mesh_key, "error": p.error} for p in rows},
         )
     if stages or tasks:
-        repo.add_seconds(s, job_id, stages=stages, tasks=tasks, progress=state.progress)
+        repo.add_seconds(
+            s, job_id, stages=stages, tasks=tasks, base=state.seconds, progress=state.progress
+        )
     takeable = any(
         p.status == "pending" or _aware(p.claimed_at or lease_cutoff) < lease_cutoff
         for p in open_parts
@@ -744,6 +746,7 @@ def finalize(
         base_id = job.base_version_id
         gen_name, _, gen_seed = _generation(request, edit)
         asset_id = job.asset_id
+        rows, refs = repo.parts_with_refs(s, job_id)
         parts = [
             (
                 p.index,
@@ -755,7 +758,7 @@ def finalize(
                 p.error,
                 p.faces,
             )
-            for p in repo.parts_of(s, job_id)
+            for p in rows
         ]
         still_open = [p[0] for p in parts if p[5] in repo.OPEN]
         if still_open:
@@ -765,7 +768,9 @@ def finalize(
             )
         seg_key = job.segmentation_key
         lift_record = job.lift
-        refs = repo.blob_refs(s, [p[4] for p in parts if p[4]] + ([seg_key] if seg_key else []))
+        wanted = [p[4] for p in parts if p[4]] + ([seg_key] if seg_key else [])
+        # a key the join did not find (no parts, or unrecorded): asked for, or NotFound
+        refs.update(repo.blob_refs(s, [k for k in wanted if k not in refs]))
         seg_ref = refs[seg_key] if seg_key else None
         repo.start_stage(s, job_id, Stage.retrieve, 0.0)
     if asset_id is None:
