@@ -26,6 +26,14 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+#: the stages each task computes (its wall time minus these is its own overhead)
+TASK_STAGES = {
+    "plan": ("load", "lift", "segment"),
+    "generate": ("generate",),
+    "finalize": ("retrieve", "assemble"),
+}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
@@ -76,7 +84,7 @@ def main() -> int:
                     GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size)
                 )
                 submit = time.time() - t0
-                st = client.wait(job, timeout=300, poll=0.02)
+                st = client.wait(job, timeout=300, poll=0.1)
                 if st.state is not JobState.succeeded or st.result is None or not st.finished_at:
                     raise SystemExit(f"job failed: {st.error}")
                 wall = st.finished_at.timestamp() - t0
@@ -99,6 +107,11 @@ def main() -> int:
                     "submit": submit,
                     "between": wall - in_tasks - submit,
                     "in_tasks_not_compute": in_tasks - compute,
+                    **{
+                        f"{task} task": st.task_seconds.get(task, 0.0)
+                        - sum(st.result.stage_seconds.get(k, 0.0) for k in stages)
+                        for task, stages in TASK_STAGES.items()
+                    },
                     "retrieve_ms": float(stats["retrieve_ms_median"]),
                     **st.result.stage_seconds,
                 }
@@ -109,7 +122,7 @@ def main() -> int:
                     "bare.plan", args=[run, batches], queue="bench_front", ignore_result=True
                 )
                 while (done := r.get(f"bare:done:{run}")) is None:
-                    time.sleep(0.02)
+                    time.sleep(0.1)
                 bare_wall = float(done) - t0
                 if i > 0:
                     ours.append(row)
@@ -142,6 +155,8 @@ def main() -> int:
                 f"    in tasks, not compute      {med['in_tasks_not_compute']:8.4f}"
                 "   (DB, blobs, decoding: benchmarks/job_profile.py splits it)"
             )
+            for task in TASK_STAGES:
+                print(f"      {task + ' task':<24} {med[task + ' task']:8.4f}")
             print(
                 f"    between tasks              {med['between']:8.4f}"
                 f"   {med['between'] / bare_med:6.2f}x bare   (hops, chord bookkeeping)"

@@ -21,8 +21,18 @@ from schemas.jobs import JobState
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
 FINISHED = tuple(s.value for s in JobState if s.finished)
-#: the jobs table, for statements that need no ORM (see _update_job)
+#: the jobs and parts tables, for statements that need no ORM (see _update_job)
 JOBS: Table = Job.__table__  # type: ignore[assignment]
+PARTS: Table = Part.__table__  # type: ignore[assignment]
+ASSETS: Table = Asset.__table__  # type: ignore[assignment]
+
+
+def _expire_loaded(session: Session, cls: type) -> None:
+    """Expire the ``cls`` objects this session holds (a table-level UPDATE changed rows
+    the ORM does not know about): reading one afterwards loads it again."""
+    for obj in list(session.identity_map.values()):
+        if isinstance(obj, cls):
+            session.expire(obj)
 
 
 def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
@@ -180,16 +190,18 @@ def commit_version(
         raise Conflict(f"version {number} of asset {asset_id} was taken concurrently") from exc
     if not move_head:
         return version
+    assets = ASSETS.c
     moved = session.execute(
-        update(Asset)
+        update(ASSETS)
         .where(
-            Asset.id == asset_id,
-            Asset.head_version_id.is_(head_id)
+            assets.id == asset_id,
+            assets.head_version_id.is_(head_id)
             if head_id is None
-            else Asset.head_version_id == head_id,
+            else assets.head_version_id == head_id,
         )
         .values(head_version_id=version.id, updated_at=utcnow())
     )
+    session.expire(asset)  # the UPDATE went to the table: reload the head on next read
     if moved.rowcount != 1:  # type: ignore[attr-defined]
         raise Conflict(f"asset {asset_id} head moved while version {number} was written")
     return version
@@ -529,8 +541,8 @@ class ClaimedPart:
 
 def _takeable(lease_cutoff: datetime) -> Any:
     return or_(
-        Part.status == "pending",
-        and_(Part.status == CLAIMED, Part.claimed_at < lease_cutoff),
+        PARTS.c.status == "pending",
+        and_(PARTS.c.status == CLAIMED, PARTS.c.claimed_at < lease_cutoff),
     )
 
 
@@ -556,6 +568,8 @@ def claim_parts(
     PostgreSQL), and the UPDATE checks again that each part is still takeable, so two
     workers never hold one part. Each claimed part's ``attempts`` goes up by one.
 
+    The statements are on the tables, not the mapped classes (an ORM-enabled UPDATE …
+    RETURNING costs 1.3 ms more here); Part objects this session holds are expired.
     One statement per source: ``WITH picked AS MATERIALIZED (SELECT … LIMIT … FOR UPDATE
     SKIP LOCKED) UPDATE … WHERE id IN (SELECT id FROM picked) RETURNING …``. The CTE must
     be materialized: as a plain ``IN (SELECT … LIMIT … SKIP LOCKED)`` PostgreSQL may rescan
@@ -567,21 +581,21 @@ def claim_parts(
 
     def take(picked: Any) -> list[ClaimedPart]:
         chosen = picked.cte("picked").prefix_with("MATERIALIZED", dialect="postgresql")
+        t = PARTS.c
         rows = session.execute(
-            update(Part)
-            .where(Part.id.in_(select(chosen.c.id)), takeable)
+            update(PARTS)
+            .where(t.id.in_(select(chosen.c.id)), takeable)
             .values(
                 status=CLAIMED,
                 claim=claim,
                 claimed_by=worker,
                 claimed_at=now,
-                attempts=Part.attempts + 1,
+                attempts=t.attempts + 1,
                 updated_at=now,
             )
-            .returning(
-                Part.job_id, Part.index, Part.segment, Part.points_key, Part.seed, Part.attempts
-            )
+            .returning(t.job_id, t.index, t.segment, t.points_key, t.seed, t.attempts)
         ).all()
+        _expire_loaded(session, Part)
         return [
             ClaimedPart(
                 job_id=job,
@@ -595,28 +609,29 @@ def claim_parts(
         ]
 
     out: list[ClaimedPart] = []
+    p, j = PARTS.c, JOBS.c
     if batch is not None:
         out += take(
-            select(Part.id)
-            .where(Part.job_id == job_id, Part.batch == batch, takeable)
-            .order_by(Part.index)
+            select(p.id)
+            .where(p.job_id == job_id, p.batch == batch, takeable)
+            .order_by(p.index)
             .limit(limit)
             .with_for_update(skip_locked=True)
         )
     if fill and pool is not None and len(out) < limit:
         # the parts just taken are claimed now (this transaction sees it), so not takeable
         out += take(
-            select(Part.id)
-            .join(Job, Job.id == Part.job_id)
+            select(p.id)
+            .join(JOBS, j.id == p.job_id)
             .where(
-                Part.pool == pool,
+                p.pool == pool,
                 takeable,
-                Job.status.not_in(FINISHED),
-                Job.cancel_requested.is_(False),
+                j.status.not_in(FINISHED),
+                j.cancel_requested.is_(False),
             )
-            .order_by(Job.priority, Job.created_at, Part.job_id, Part.index)
+            .order_by(j.priority, j.created_at, p.job_id, p.index)
             .limit(limit - len(out))
-            .with_for_update(of=Part, skip_locked=True)
+            .with_for_update(of=PARTS, skip_locked=True)
         )
     return sorted(out, key=lambda p: (p.job_id != job_id, str(p.job_id), p.index))
 
