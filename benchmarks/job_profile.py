@@ -167,29 +167,22 @@ def main() -> int:
         print(f"\nmedian over {args.runs} jobs, milliseconds (n: counts per step)")
         print(f"{'step':<10}" + "".join(f"{c:>14}" for c in cols) + f"{'rest':>10}")
         total: dict[str, float] = defaultdict(float)
+
+        def line(label: str, values: dict[str, float], rest: float) -> str:
+            cells = (
+                f"{values[c]:>14.0f}" if c.startswith("n ") else f"{1000 * values[c]:>14.2f}"
+                for c in cols
+            )
+            return f"{label:<10}" + "".join(cells) + f"{1000 * rest:>10.2f}"
+
         for name, runs in rows.items():
             med = {c: statistics.median(r.get(c, 0.0) for r in runs) for c in cols}
             timed = sum(med[c] for c in cols if c not in ("wall", "n sql", "n commit"))
-            med_rest = med["wall"] - timed
             for c in cols:
                 total[c] += med[c]
-            total["rest"] += med_rest
-            print(
-                f"{name:<10}"
-                + "".join(
-                    f"{med[c]:>14.0f}" if c.startswith("n ") else f"{1000 * med[c]:>14.2f}"
-                    for c in cols
-                )
-                + f"{1000 * med_rest:>10.2f}"
-            )
-        print(
-            f"{'all':<10}"
-            + "".join(
-                f"{total[c]:>14.0f}" if c.startswith("n ") else f"{1000 * total[c]:>14.2f}"
-                for c in cols
-            )
-            + f"{1000 * total['rest']:>10.2f}"
-        )
+            total["rest"] += med["wall"] - timed
+            print(line(name, med, med["wall"] - timed))
+        print(line("all", total, total["rest"]))
         print(f"overhead (wall - compute): {1000 * (total['wall'] - total['compute']):.1f} ms")
         if args.statements:
             for name, counts in statements.items():

@@ -17,6 +17,16 @@ from tests.integration.conftest import PG_ADMIN
 pytestmark = pytest.mark.integration
 
 
+def _terminate(pid: int) -> None:
+    """Kill one server backend, as a PostgreSQL restart or a dropped connection would."""
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as c:
+            c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": pid})
+    finally:
+        admin.dispose()
+
+
 def _backend_pid(database: Database) -> int:
     with database.session() as s:
         return int(s.execute(text("SELECT pg_backend_pid()")).scalar_one())
@@ -52,17 +62,14 @@ def test_idle_connection_killed_server_side_is_replaced(
 ) -> None:
     monkeypatch.setattr(dbmod, "PING_AFTER_IDLE_S", 0.2)
     database = Database(pg_url)
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
     try:
         first = _backend_pid(database)
-        with admin.connect() as c:
-            c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": first})
+        _terminate(first)
         time.sleep(0.4)  # idle past the threshold: the next checkout pings, finds it dead
         second = _backend_pid(database)  # no error reaches the caller
         assert second != first
     finally:
         database.dispose()
-        admin.dispose()
 
 
 def test_killed_connection_used_at_once_fails_transiently_then_recovers(pg_url: str) -> None:
@@ -73,18 +80,15 @@ def test_killed_connection_used_at_once_fails_transiently_then_recovers(pg_url: 
     from worker.tasks import transient_errors
 
     database = Database(pg_url)
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
     try:
         first = _backend_pid(database)
-        with admin.connect() as c:
-            c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": first})
+        _terminate(first)
         with pytest.raises(sqlalchemy.exc.OperationalError) as info:
             _backend_pid(database)
         assert isinstance(info.value, transient_errors())
         assert _backend_pid(database) != first
     finally:
         database.dispose()
-        admin.dispose()
 
 
 def _job_with_parts(database: Database, n: int, pool: str) -> Any:
