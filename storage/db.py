@@ -39,6 +39,10 @@ def ping_when_idle(engine: Engine) -> None:
     (``worker.tasks.transient_errors``), and the pool drops that connection.
     """
 
+    # only the driver's errors mean "gone"; anything else (a time limit raised in the
+    # middle of the ping) propagates as itself
+    dbapi_errors = engine.dialect.loaded_dbapi.Error
+
     @event.listens_for(engine, "checkin")
     def _checked_in(_dbapi_conn: Any, record: Any) -> None:
         record.info["idle_since"] = time.monotonic()
@@ -50,7 +54,7 @@ def ping_when_idle(engine: Engine) -> None:
             return  # just connected, or used a moment ago
         try:
             _ping(dbapi_conn)
-        except Exception as err:  # the pool retries the checkout with a new connection
+        except dbapi_errors as err:  # the pool retries the checkout with a new connection
             raise exc.DisconnectionError(f"pooled connection is gone: {err}") from err
 
 

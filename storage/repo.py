@@ -646,9 +646,10 @@ def renew_claim(session: Session, claim: uuid.UUID) -> int:
         .values(claimed_at=now)
         .returning(Part.job_id)
     ).all()
-    jobs = {r.job_id for r in held}
-    if jobs:
-        session.execute(update(Job).where(Job.id.in_(jobs)).values(updated_at=now))
+    # one job at a time, in the order every other writer locks jobs in (by id as text),
+    # so a renewal and a worker writing results for the same jobs cannot deadlock
+    for job in sorted({r.job_id for r in held}, key=str):
+        _update_job(session, job, updated_at=now)
     return len(held)
 
 
@@ -729,32 +730,28 @@ class JobParts:
         return sum(p.status not in OPEN for p in self.parts) / len(self.parts)
 
 
-def job_parts(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> JobParts:
-    """The job's status, cancel flag and seconds, and every part's state, in one SELECT
-    (the job LEFT JOIN its parts); ``lock`` locks the job's row (``FOR UPDATE OF jobs``),
-    so the seconds can be added to without reading them again. NotFound for an unknown
-    job."""
-    stmt = (
-        select(
-            Job.status,
-            Job.cancel_requested,
-            Job.stage_seconds,
-            Job.task_seconds,
-            Part.index,
-            Part.batch,
-            Part.status,
-            Part.mesh_key,
-            Part.error,
-            Part.claimed_at,
-        )
-        .select_from(Job)
-        .outerjoin(Part, Part.job_id == Job.id)
-        .where(Job.id == job_id)
-        .order_by(Part.index)
-    )
-    rows = session.execute(stmt.with_for_update(of=Job) if lock else stmt).all()
-    if not rows:
+def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
+    """The job's status, cancel flag and seconds, with its row locked (``FOR UPDATE``: the
+    seconds can be added to without reading them again), then every part's state.
+
+    Two statements, not one join: a join ``FOR UPDATE OF jobs`` that waits for another
+    transaction's lock on the job returns the job row as that transaction left it but the
+    parts as they were before the wait (PostgreSQL rechecks only the locked row), so a
+    batch another worker just finished would look open. NotFound for an unknown job."""
+    j = JOBS.c
+    job = session.execute(
+        select(j.status, j.cancel_requested, j.stage_seconds, j.task_seconds)
+        .where(j.id == job_id)
+        .with_for_update()
+    ).one_or_none()
+    if job is None:
         raise NotFound(f"job {job_id} does not exist")
+    p = PARTS.c
+    rows = session.execute(
+        select(p.index, p.batch, p.status, p.mesh_key, p.error, p.claimed_at)
+        .where(p.job_id == job_id)
+        .order_by(p.index)
+    ).all()
     parts = [
         PartState(
             index=int(index),
@@ -764,15 +761,13 @@ def job_parts(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> Job
             error=error,
             claimed_at=claimed_at,
         )
-        for *_, index, batch, status, mesh_key, error, claimed_at in rows
-        if index is not None
+        for index, batch, status, mesh_key, error, claimed_at in rows
     ]
-    first = rows[0]
     return JobParts(
-        status=first[0],
-        cancel_requested=bool(first[1]),
+        status=job.status,
+        cancel_requested=bool(job.cancel_requested),
         parts=parts,
-        seconds=JobSeconds(dict(first[2] or {}), dict(first[3] or {})),
+        seconds=JobSeconds(dict(job.stage_seconds or {}), dict(job.task_seconds or {})),
     )
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -433,11 +434,11 @@ def generate_batch(
         pool = pool_key(gen_name, gen_config)
         limit = request.batch_size
         claimed = claim_more(s, claim)
-        wait = fill and _worth_waiting(rt, s, claimed, limit)
-    flushed = False
+        checked = fill and 0 < len(claimed) < limit
+        wait = checked and _worth_waiting(rt, s)
     while True:
-        if wait and not flushed:  # other jobs' parts are about to arrive: wait once
-            flushed = True
+        if wait:  # other jobs' parts are about to arrive: wait, once per task
+            wait = False
             time.sleep(rt.settings.batch_flush_s)
             with rt.db.session() as s:
                 claimed += claim_more(s, claim, own=False, room=limit - len(claimed))
@@ -457,7 +458,9 @@ def generate_batch(
         claim = uuid.uuid4()
         with rt.db.session() as s:
             claimed = claim_more(s, claim)
-            wait = fill and not flushed and _worth_waiting(rt, s, claimed, limit)
+            if fill and not checked and 0 < len(claimed) < limit:  # asked once per task
+                checked = True
+                wait = _worth_waiting(rt, s)
 
 
 def _stopped(
@@ -486,7 +489,7 @@ def _settle(
     one UPDATE. Returns (the task's result once no part of the batch is open, or the job
     finished or was canceled, else None; whether an open part may be taken now; the job's
     generation progress). Reads the job (locked) and its parts in one statement."""
-    state = repo.job_parts(s, job_id, lock=True)
+    state = repo.job_parts(s, job_id)
     stopped = _stopped(s, job_id, state.status, state.cancel_requested, batch)
     if stopped is not None:
         if stages:
@@ -520,15 +523,15 @@ def _aware(t: Any) -> Any:
     return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
-def _worth_waiting(rt: Runtime, s: Any, claimed: list[repo.ClaimedPart], limit: int) -> bool:
+def _worth_waiting(rt: Runtime, s: Any) -> bool:
     """Whether a call that is not full should wait ``batch_flush_s`` for more parts: when
     jobs are being planned now (their parts are about to arrive). Asked in the claim's
-    own transaction."""
+    own transaction, at the task's first call that is not full."""
     from datetime import timedelta
 
     from storage.models import utcnow
 
-    if not claimed or len(claimed) >= limit or rt.settings.batch_flush_s <= 0:
+    if rt.settings.batch_flush_s <= 0:
         return False
     recent = utcnow() - timedelta(seconds=max(rt.settings.part_lease_s, 10.0))
     return repo.planning_jobs(s, recent) > 0
@@ -541,6 +544,11 @@ class _LeaseRenewer:
     (starting and joining a thread cost 1 ms per call)."""
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh state: at start, and in a forked child (the parent's lock may have been
+        held at the fork, and its thread did not come along)."""
         import threading
 
         self.lock = threading.Lock()
@@ -562,12 +570,11 @@ class _LeaseRenewer:
                 self.held.pop(claim, None)
 
     def _ensure_thread(self) -> None:
-        import os
         import threading
 
-        if self.pid != os.getpid():  # not started yet, or this is a forked child
-            self.pid = os.getpid()
+        if self.pid != os.getpid():  # not started yet (a forked child starts afresh)
             threading.Thread(target=self._run, name="meshrag-lease", daemon=True).start()
+            self.pid = os.getpid()
 
     def _run(self) -> None:
         while True:
@@ -588,6 +595,8 @@ class _LeaseRenewer:
 
 
 _renewer = _LeaseRenewer()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_renewer.reset)
 
 
 def _generate_claimed(

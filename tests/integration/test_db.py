@@ -165,3 +165,61 @@ def test_claims_on_postgres_respect_the_limit_and_skip_locked_rows(own_pg_url: s
             assert all(p.attempts == 1 for p in [*first, *second])
     finally:
         database.dispose()
+
+
+def test_a_ping_interrupted_by_something_else_is_not_taken_for_a_dead_connection(
+    pg_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Only the driver's errors mean "gone": a time limit raised during the ping (Celery's
+    SoftTimeLimitExceeded, here a stand-in) reaches the task instead of a silent reconnect."""
+
+    class TimeLimit(Exception):
+        pass
+
+    database = Database(pg_url)
+    try:
+        _backend_pid(database)
+        monkeypatch.setattr(dbmod, "PING_AFTER_IDLE_S", 0.0)
+
+        def interrupted(conn: Any) -> None:
+            raise TimeLimit("soft time limit")
+
+        monkeypatch.setattr(dbmod, "_ping", interrupted)
+        time.sleep(0.01)
+        with pytest.raises(TimeLimit):
+            _backend_pid(database)
+    finally:
+        database.dispose()
+
+
+def test_a_batch_that_waited_for_its_job_lock_sees_the_parts_as_they_are_now(
+    own_pg_url: str,
+) -> None:
+    """Another worker finishes the batch's last parts and holds the job row until it
+    commits; the settle that waited for that lock must then see the parts done (a single
+    join FOR UPDATE would return them as they were before the wait)."""
+    import threading
+
+    from storage import repo
+
+    database = Database(own_pg_url)
+    database.migrate()
+    try:
+        job = _job_with_parts(database, 4, "p")
+        seen: list[str] = []
+        with database.session() as other:
+            other.execute(text("UPDATE parts SET status = 'done' WHERE job_id = :j"), {"j": job})
+            repo.job_parts(other, job)  # locks the job row until this block commits
+
+            def settle() -> None:
+                with database.session() as s:
+                    seen.extend(p.status for p in repo.job_parts(s, job).parts)
+
+            waiting = threading.Thread(target=settle)
+            waiting.start()
+            time.sleep(0.5)  # the settle is now blocked on the job's lock
+            assert waiting.is_alive() and seen == []
+        waiting.join(timeout=10)
+        assert seen == ["done"] * 4
+    finally:
+        database.dispose()

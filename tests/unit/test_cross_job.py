@@ -360,8 +360,12 @@ def test_a_call_that_is_not_full_waits_once_for_a_job_being_planned(
             assert service.plan(rt, b) == [0]
 
     monkeypatch.setattr(service.time, "sleep", sleep)
+    asked: list[object] = []
+    planning = repo.planning_jobs
+    monkeypatch.setattr(repo, "planning_jobs", lambda *a: asked.append(a) or planning(*a))
     result = service.generate_batch(rt, a, 0)
     assert waits == [rt.settings.batch_flush_s]
+    assert len(asked) == 1  # asked once per task, at its first call that is not full
     assert result["status"] == "done"
     calls = claims(rt, [a, b])
     assert sorted(len(parts) for parts in calls.values()) == [6]
@@ -370,3 +374,18 @@ def test_a_call_that_is_not_full_waits_once_for_a_job_being_planned(
     waits.clear()
     assert service.generate_batch(rt, d, 0)["status"] == "done"
     assert waits == []
+
+
+def test_a_forked_child_gets_its_own_lease_renewer() -> None:
+    """Celery's prefork pool forks workers: the child's renewer starts afresh, even if
+    the parent held the renewer's lock at the fork (the child would hang on it)."""
+    import os
+
+    renewer = service._renewer
+    with renewer.lock:
+        pid = os.fork()
+        if pid == 0:  # the child: a fresh, free lock and no parent thread
+            ok = renewer.lock.acquire(timeout=2) and renewer.pid is None and not renewer.held
+            os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
