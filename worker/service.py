@@ -488,7 +488,8 @@ def _settle(
     share), its progress and — once the batch is closed — the task's seconds written in
     one UPDATE. Returns (the task's result once no part of the batch is open, or the job
     finished or was canceled, else None; whether an open part may be taken now; the job's
-    generation progress). Reads the job (locked) and its parts in one statement."""
+    generation progress). Locks the job's row, then reads its parts
+    (:func:`storage.repo.job_parts`)."""
     state = repo.job_parts(s, job_id)
     stopped = _stopped(s, job_id, state.status, state.cancel_requested, batch)
     if stopped is not None:
