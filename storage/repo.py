@@ -345,6 +345,33 @@ class JobSeconds:
         return JobSeconds(_merged(self.stages, stages or {}), _merged(self.tasks, tasks or {}))
 
 
+@dataclass(frozen=True)
+class LockedJob:
+    """What a writer of a job's seconds reads with its row locked."""
+
+    status: str
+    cancel_requested: bool
+    seconds: JobSeconds
+
+
+def _lock_job(session: Session, job_id: uuid.UUID) -> LockedJob:
+    """Lock the job's row (``FOR UPDATE``) and read its status, cancel flag and seconds;
+    NotFound for an unknown job. Every read-modify-write of a job's seconds starts here."""
+    j = JOBS.c
+    row = session.execute(
+        select(j.status, j.cancel_requested, j.stage_seconds, j.task_seconds)
+        .where(j.id == job_id)
+        .with_for_update()
+    ).one_or_none()
+    if row is None:
+        raise NotFound(f"job {job_id} does not exist")
+    return LockedJob(
+        status=row.status,
+        cancel_requested=bool(row.cancel_requested),
+        seconds=JobSeconds(dict(row.stage_seconds or {}), dict(row.task_seconds or {})),
+    )
+
+
 def add_seconds(
     session: Session,
     job_id: uuid.UUID,
@@ -357,15 +384,10 @@ def add_seconds(
     """Add compute seconds per stage and wall seconds per task (summed over batches), and
     set any other job columns given, in one locked read and one UPDATE. ``base``: the
     job's seconds as this transaction already read them with the row locked
-    (:func:`job_parts` with ``lock``), which saves the read. Returns the job's stage
-    seconds after the addition."""
+    (:func:`job_parts`), which saves the read. Returns the job's stage seconds after the
+    addition."""
     if base is None:
-        row = session.execute(
-            select(Job.stage_seconds, Job.task_seconds).where(Job.id == job_id).with_for_update()
-        ).one_or_none()
-        if row is None:
-            raise NotFound(f"job {job_id} does not exist")
-        base = JobSeconds(dict(row.stage_seconds or {}), dict(row.task_seconds or {}))
+        base = _lock_job(session, job_id).seconds
     if stages:
         values["stage_seconds"] = _merged(base.stages, stages)
     if tasks:
@@ -444,16 +466,8 @@ def lock_unfinished(session: Session, job_id: uuid.UUID) -> JobSeconds | None:
     """Lock the job's row (``FOR UPDATE``): its seconds so far while it is unfinished,
     None once it finished. Two finalizers of one job (a redelivered message, a requeue)
     commit one version between them: the second waits here, then sees it finished."""
-    row = session.execute(
-        select(Job.status, Job.stage_seconds, Job.task_seconds)
-        .where(Job.id == job_id)
-        .with_for_update()
-    ).one_or_none()
-    if row is None:
-        raise NotFound(f"job {job_id} does not exist")
-    if row.status in FINISHED:
-        return None
-    return JobSeconds(dict(row.stage_seconds or {}), dict(row.task_seconds or {}))
+    job = _lock_job(session, job_id)
+    return None if job.status in FINISHED else job.seconds
 
 
 def planning_jobs(session: Session, since: datetime) -> int:
@@ -715,7 +729,7 @@ class PartState:
 
 @dataclass(frozen=True)
 class JobParts:
-    """A job's state and its parts' states, read together (one statement)."""
+    """A job's state (read with its row locked) and its parts' states."""
 
     status: str
     cancel_requested: bool
@@ -738,14 +752,7 @@ def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
     transaction's lock on the job returns the job row as that transaction left it but the
     parts as they were before the wait (PostgreSQL rechecks only the locked row), so a
     batch another worker just finished would look open. NotFound for an unknown job."""
-    j = JOBS.c
-    job = session.execute(
-        select(j.status, j.cancel_requested, j.stage_seconds, j.task_seconds)
-        .where(j.id == job_id)
-        .with_for_update()
-    ).one_or_none()
-    if job is None:
-        raise NotFound(f"job {job_id} does not exist")
+    job = _lock_job(session, job_id)
     p = PARTS.c
     rows = session.execute(
         select(p.index, p.batch, p.status, p.mesh_key, p.error, p.claimed_at)
@@ -764,10 +771,7 @@ def job_parts(session: Session, job_id: uuid.UUID) -> JobParts:
         for index, batch, status, mesh_key, error, claimed_at in rows
     ]
     return JobParts(
-        status=job.status,
-        cancel_requested=bool(job.cancel_requested),
-        parts=parts,
-        seconds=JobSeconds(dict(job.stage_seconds or {}), dict(job.task_seconds or {})),
+        status=job.status, cancel_requested=job.cancel_requested, parts=parts, seconds=job.seconds
     )
 
 
