@@ -131,12 +131,16 @@ def main() -> int:
             job = out if job is None else job
             after = _stage_seconds(rt, job)
             compute = sum(v - before.get(k, 0.0) for k, v in after.items() if k != "store")
-            if counted:
-                rows[name].append({"wall": wall, "compute": compute, **seen})
+            if counted:  # a job's batches add up to its one generate row
+                this_job = job_rows.setdefault(name, defaultdict(float))
+                for k, v in {"wall": wall, "compute": compute, **seen}.items():
+                    this_job[k] += v
                 statements[name] += seen_statements
             return out
 
+        job_rows: dict[str, dict[str, float]] = {}  # the current job's steps
         for i in range(args.runs + 1):  # run 0 warms caches up and is not counted
+            job_rows.clear()
             request = GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size)
             counted = i > 0
             job = step("submit", None, lambda r=request: client._insert_job(r)[0], counted)
@@ -161,10 +165,15 @@ def main() -> int:
             st = client.status(job)
             if st.state is not JobState.succeeded:
                 raise SystemExit(f"job failed: {st.error}")
+            for name, values in job_rows.items():
+                rows[name].append(values)
 
         cols = ["wall", "compute", "sql", "n sql", "commit", "n commit"]
         cols += ["blob get", "blob put", "blob put_many"]
-        print(f"\nmedian over {args.runs} jobs, milliseconds (n: counts per step)")
+        print(
+            f"\nmedian over {args.runs} jobs, milliseconds (n: counts per step; generate: "
+            "all of a job's batches)"
+        )
         print(f"{'step':<10}" + "".join(f"{c:>14}" for c in cols) + f"{'rest':>10}")
         total: dict[str, float] = defaultdict(float)
 
