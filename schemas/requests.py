@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import uuid
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt
 
@@ -26,6 +27,28 @@ Prune = Annotated[
 ]
 
 
+def _finite_numbers(config: dict[str, Any]) -> dict[str, Any]:
+    """Refuse NaN and ±inf anywhere in a plugin config: the job stores its request as
+    JSON, which has no such numbers (they would reach the worker as null)."""
+
+    def walk(value: Any, where: str) -> None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{where} is {value}: a config holds finite numbers only")
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{where}.{k}" if where else str(k))
+        elif isinstance(value, list | tuple):
+            for i, v in enumerate(value):
+                walk(v, f"{where}[{i}]")
+
+    walk(config, "")
+    return config
+
+
+#: a plugin's settings, checked by the plugin's own model in the worker (and at submit)
+PluginConfig = Annotated[dict[str, Any], AfterValidator(_finite_numbers)]
+
+
 class GenerateRequest(BaseModel):
     """Generate a mesh from a prompt; the result becomes the next version of an asset.
 
@@ -39,9 +62,9 @@ class GenerateRequest(BaseModel):
     asset_id: uuid.UUID | None = None
     asset_name: str | None = Field(default=None, min_length=1, max_length=200)
     segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
-    segmenter_config: dict[str, Any] = Field(default_factory=dict)
+    segmenter_config: PluginConfig = Field(default_factory=dict)
     generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
-    generator_config: dict[str, Any] = Field(default_factory=dict)
+    generator_config: PluginConfig = Field(default_factory=dict)
     lifter: str | None = Field(
         default=None,
         min_length=1,
@@ -49,7 +72,7 @@ class GenerateRequest(BaseModel):
         description="image/text prompts: the lifter (default visual_hull for images, "
         "text_library for text); not allowed for point-cloud prompts",
     )
-    lifter_config: dict[str, Any] = Field(default_factory=dict)
+    lifter_config: PluginConfig = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64, description="parts per generation task")
     prune: Prune = DEFAULT_PRUNE
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
@@ -124,11 +147,11 @@ class EditRequest(BaseModel):
     )
     min_residual_points: int = Field(default=48, ge=1, le=100_000)
     segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
-    segmenter_config: dict[str, Any] = Field(default_factory=dict)
+    segmenter_config: PluginConfig = Field(default_factory=dict)
     generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
-    generator_config: dict[str, Any] = Field(default_factory=dict)
+    generator_config: PluginConfig = Field(default_factory=dict)
     lifter: str | None = Field(default=None, min_length=1, max_length=64)
-    lifter_config: dict[str, Any] = Field(default_factory=dict)
+    lifter_config: PluginConfig = Field(default_factory=dict)
     batch_size: int = Field(default=8, ge=1, le=64)
     prune: Prune = DEFAULT_PRUNE
     seed: int = Field(default=0, ge=0, le=2**31 - 1)

@@ -11,10 +11,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from schemas.errors import InvalidRequest, MeshragError
 from schemas.jobs import JobState, JobStatus, Stage
 from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
-from worker.config import Settings
+from worker.config import ConfigError, Settings
 
 STAGES = [s.value for s in Stage]
 
@@ -59,12 +61,13 @@ def _prompt(args: argparse.Namespace, client: Any) -> tuple[Any, str]:
 
 def _request(args: argparse.Namespace, client: Any) -> Any:
     from schemas.requests import GenerateRequest
+    from worker.client import parse_id
 
     prompt, default_name = _prompt(args, client)
     lifter_config = _json_option(args.lifter_config, "--lifter-config") or {}
     return GenerateRequest(
         prompt=prompt,
-        asset_id=uuid.UUID(args.asset) if args.asset else None,
+        asset_id=parse_id(args.asset, "asset") if args.asset else None,
         asset_name=None if args.asset else (args.name or default_name),
         lifter=args.lifter,
         lifter_config=lifter_config,
@@ -195,8 +198,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_generate(args)
 
 
+def _version_number(text: str) -> int:
+    """``--base N``: a version number (>= 1)."""
+    try:
+        number = int(text)
+    except ValueError:
+        raise InvalidRequest(
+            f"--base {text!r} is not a version number (1, 2, …) or 'head'"
+        ) from None
+    if number < 1:
+        raise InvalidRequest(f"--base {number}: version numbers start at 1")
+    return number
+
+
 def _edit_request(args: argparse.Namespace, client: Any) -> Any:
     from schemas.requests import EditRequest, PartOps
+    from worker.client import parse_id
 
     kinds = [
         bool(args.image),
@@ -222,9 +239,9 @@ def _edit_request(args: argparse.Namespace, client: Any) -> Any:
             seed=args.part_seed,
             add=client.upload_prompt(args.add_points) if args.add_points else None,
         )
-    base: int | str = "head" if args.base in (None, "head") else int(args.base)
+    base: int | str = "head" if args.base in (None, "head") else _version_number(args.base)
     return EditRequest(
-        asset_id=uuid.UUID(args.asset),
+        asset_id=parse_id(args.asset, "asset"),
         base_version=base,  # type: ignore[arg-type]
         guidance=guidance,
         branch=args.branch,
@@ -926,12 +943,30 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _validation_message(exc: ValidationError) -> str:
+    """A schema's errors as one line: ``batch_size: Input should be greater than or equal
+    to 1 (got 0); …``, without pydantic's URLs."""
+    parts = []
+    for error in exc.errors()[:5]:
+        where = ".".join(str(p) for p in error.get("loc", ())) or exc.title
+        got = error.get("input")
+        shown = f" (got {got!r})" if not isinstance(got, dict | list) else ""
+        parts.append(f"{where}: {str(error.get('msg', '')).removeprefix('Value error, ')}{shown}")
+    return "; ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return int(args.func(args))
     except MeshragError as exc:
         print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
+        return 2
+    except ConfigError as exc:
+        print(f"meshrag: configuration: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # an option out of range, caught by the request's schema
+        print(f"meshrag: invalid_request: {_validation_message(exc)}", file=sys.stderr)
         return 2
     except (TimeoutError, FileNotFoundError, IsADirectoryError) as exc:
         print(f"meshrag: {exc}", file=sys.stderr)

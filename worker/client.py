@@ -56,6 +56,19 @@ def _first_error(exc: ValueError) -> str:
     return str(exc)
 
 
+def parse_id(value: uuid.UUID | str, what: str) -> uuid.UUID:
+    """``value`` as a UUID; InvalidRequest naming ``what`` (job, asset) when it is not one."""
+    if isinstance(value, uuid.UUID):
+        return value
+    try:
+        return uuid.UUID(str(value).strip())
+    except ValueError:
+        raise InvalidRequest(
+            f"{what} id {str(value)[:80]!r} is not an id: expected a UUID such as "
+            "3f2a9c1e-8b4d-4e1f-9a0b-2c3d4e5f6a7b"
+        ) from None
+
+
 class Client:
     def __init__(self, settings: Settings | None = None) -> None:
         self.rt = Runtime(settings or Settings.from_env())
@@ -235,6 +248,7 @@ class Client:
             sample_points=min(prompt.sample_points, 2048),
             seed=seed,
             limits=limits,
+            check_points=prompt.sample_points,
         )
 
     # -- jobs ------------------------------------------------------------------------------
@@ -363,7 +377,7 @@ class Client:
         worker's next stage or batch; a finished one is left as it is. No version is made."""
         from worker.service import cancel
 
-        cancel(self.rt, uuid.UUID(str(job_id)))
+        cancel(self.rt, parse_id(job_id, "job"))
         return self.status(job_id)
 
     def reap(
@@ -390,7 +404,7 @@ class Client:
         )
 
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
-        jid = uuid.UUID(str(job_id))
+        jid = parse_id(job_id, "job")
         with self.rt.db.session() as s:
             job = repo.get_job(s, jid)
             return JobStatus(
@@ -430,7 +444,7 @@ class Client:
     # -- assets ----------------------------------------------------------------------------
 
     def asset(self, asset_id: uuid.UUID | str) -> AssetInfo:
-        aid = uuid.UUID(str(asset_id))
+        aid = parse_id(asset_id, "asset")
         with self.rt.db.session() as s:
             a: Asset = repo.get_asset(s, aid)
             head = s.get(AssetVersion, a.head_version_id) if a.head_version_id else None
@@ -445,7 +459,7 @@ class Client:
         """Every version by number: parent, job, time, message, parts, faces, blobs."""
         from worker import history
 
-        return history.history(self.rt, uuid.UUID(str(asset_id)))
+        return history.history(self.rt, parse_id(asset_id, "asset"))
 
     def import_mesh(
         self, source: str | Path | bytes, *, filename: str | None = None, name: str | None = None
@@ -464,7 +478,7 @@ class Client:
         """Parts of version ``b`` against version ``a``: added, removed, kept, moved."""
         from worker import history
 
-        return history.diff(self.rt, uuid.UUID(str(asset_id)), a, b)
+        return history.diff(self.rt, parse_id(asset_id, "asset"), a, b)
 
     def revert(
         self, asset_id: uuid.UUID | str, version: int, message: str | None = None
@@ -472,11 +486,11 @@ class Client:
         """A new head version equal to ``version`` (same GLB and parts), parent the old head."""
         from worker import history
 
-        return history.revert(self.rt, uuid.UUID(str(asset_id)), version, message)
+        return history.revert(self.rt, parse_id(asset_id, "asset"), version, message)
 
     def manifest(self, asset_id: uuid.UUID | str, version: int | None = None) -> VersionManifest:
         with self.rt.db.session() as s:
-            v = repo.get_version(s, uuid.UUID(str(asset_id)), version)
+            v = repo.get_version(s, parse_id(asset_id, "asset"), version)
             key = v.manifest_key
         return VersionManifest.model_validate_json(self.rt.blobs.get(key))
 
@@ -491,14 +505,20 @@ class Client:
         out = Path(out)
         fmt = (fmt or out.suffix.lstrip(".") or "glb").lower()
         with self.rt.db.session() as s:
-            v = repo.get_version(s, uuid.UUID(str(asset_id)), version)
+            v = repo.get_version(s, parse_id(asset_id, "asset"), version)
             mesh_key = v.mesh_key
         glb = self.rt.blobs.get(mesh_key)
         data = glb if fmt == "glb" else _convert_glb(glb, fmt)
+        if out.is_dir():
+            raise InvalidRequest(f"cannot export to {str(out)!r}: it is a directory; name a file")
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".part")
-        tmp.write_bytes(data)
-        tmp.replace(out)
+        try:
+            tmp.write_bytes(data)
+            tmp.replace(out)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return out
 
 

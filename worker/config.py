@@ -24,15 +24,38 @@ MESHRAG_VISIBILITY_TIMEOUT_S (the broker's redelivery delay) is read by ``worker
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+
+#: a prompt needs this many points (``worker.pipeline.io.CloudLimits.min_points``)
+MIN_PROMPT_POINTS = 64
 
 
 def _default_home() -> Path:
     from platformdirs import user_data_dir
 
     return Path(user_data_dir("meshrag", appauthor=False))
+
+
+class ConfigError(ValueError):
+    """A ``MESHRAG_*`` environment variable that cannot be used; the message names it."""
+
+
+def _number(env: dict[str, str], name: str, default: float, kind: type = float) -> float:
+    """The variable ``name`` as a finite number (``kind`` int: a whole one), or ``default``."""
+    raw = (env.get(name) or "").strip()
+    if not raw:
+        return default
+    what = "a whole number" if kind is int else "a number"
+    try:
+        value = float(int(raw)) if kind is int else float(raw)
+    except ValueError:
+        raise ConfigError(f"{name} must be {what}, not {raw!r}") from None
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, not {raw!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -67,27 +90,25 @@ class Settings:
         blob_url = env.get("MESHRAG_BLOB_URL") or str(home / "blobs")
         broker_url = env.get("MESHRAG_BROKER_URL") or None
         result_backend = env.get("MESHRAG_RESULT_BACKEND") or broker_url
-        try:
-            max_points = int(env.get("MESHRAG_MAX_POINTS") or 2_000_000)
-            max_bytes = int(float(env.get("MESHRAG_MAX_PROMPT_MB") or 512) * 2**20)
-            max_attempts = int(env.get("MESHRAG_MAX_ATTEMPTS") or 3)
-            stale_after = float(env.get("MESHRAG_STALE_AFTER_S") or 3600)
-            lease = float(env.get("MESHRAG_PART_LEASE_S") or 60)
-            flush = float(env.get("MESHRAG_BATCH_FLUSH_MS") or 50) / 1000.0
-        except ValueError as exc:
-            raise ValueError(
-                "MESHRAG_MAX_POINTS / MESHRAG_MAX_PROMPT_MB / MESHRAG_MAX_ATTEMPTS / "
-                "MESHRAG_STALE_AFTER_S / MESHRAG_PART_LEASE_S / MESHRAG_BATCH_FLUSH_MS must be "
-                f"numbers: {exc}"
-            ) from None
-        if max_attempts < 1 or stale_after <= 0 or lease <= 0 or flush < 0:
-            raise ValueError(
-                "MESHRAG_MAX_ATTEMPTS must be >= 1, MESHRAG_STALE_AFTER_S and "
-                "MESHRAG_PART_LEASE_S > 0, MESHRAG_BATCH_FLUSH_MS >= 0"
-            )
+        max_points = int(_number(env, "MESHRAG_MAX_POINTS", 2_000_000, int))
+        max_bytes = int(_number(env, "MESHRAG_MAX_PROMPT_MB", 512) * 2**20)
+        max_attempts = int(_number(env, "MESHRAG_MAX_ATTEMPTS", 3, int))
+        stale_after = _number(env, "MESHRAG_STALE_AFTER_S", 3600)
+        lease = _number(env, "MESHRAG_PART_LEASE_S", 60)
+        flush = _number(env, "MESHRAG_BATCH_FLUSH_MS", 50) / 1000.0
+        for name, ok, rule in (
+            ("MESHRAG_MAX_POINTS", max_points >= MIN_PROMPT_POINTS, f">= {MIN_PROMPT_POINTS}"),
+            ("MESHRAG_MAX_PROMPT_MB", max_bytes > 0, "> 0"),
+            ("MESHRAG_MAX_ATTEMPTS", max_attempts >= 1, ">= 1"),
+            ("MESHRAG_STALE_AFTER_S", stale_after > 0, "> 0"),
+            ("MESHRAG_PART_LEASE_S", lease > 0, "> 0"),
+            ("MESHRAG_BATCH_FLUSH_MS", flush >= 0, ">= 0"),
+        ):
+            if not ok:
+                raise ConfigError(f"{name} must be {rule}, not {env.get(name)!r}")
         cross = (env.get("MESHRAG_CROSS_JOB") or "").strip().lower()
         if cross not in ("", "0", "1", "true", "false", "yes", "no"):
-            raise ValueError(f"MESHRAG_CROSS_JOB must be 0 or 1, not {cross!r}")
+            raise ConfigError(f"MESHRAG_CROSS_JOB must be 0 or 1, not {cross!r}")
         return cls(
             home=home,
             database_url=database_url,

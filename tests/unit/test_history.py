@@ -194,6 +194,17 @@ def test_split_parts_reads_a_path_and_refuses_an_empty_mesh(tmp_path: Path) -> N
     nan = MeshData(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
     with pytest.raises(ValueError, match="NaN"):
         split_parts(trimesh.Trimesh(nan.vertices, nan.faces, process=False))
+    far = trimesh.creation.box()
+    far.vertices *= 1e39  # finite here, inf in the float32 GLB
+    with pytest.raises(ValueError, match=r"beyond ±1e\+12 \(largest 5e\+38\)"):
+        split_parts(far)
+    scene = trimesh.Scene()
+    for name in ("a", "b"):
+        scene.add_geometry(
+            trimesh.creation.box(), node_name=name, transform=np.diag([1e13, 1, 1, 1])
+        )
+    with pytest.raises(ValueError, match="beyond ±1e\\+12"):
+        split_parts(scene)  # each node small, but placed beyond the bound
 
 
 @pytest.mark.parametrize(

@@ -443,6 +443,44 @@ def test_degenerate_cloud() -> None:
         read_prompt(_ply(points), "ply")
 
 
+def test_tiny_cloud_is_refused_for_its_size_not_as_coincident() -> None:
+    points, _ = _cloud()
+    with pytest.raises(InvalidPrompt, match=r"bounding box is 2e-30 across; at least 1e-12"):
+        read_prompt(_ply(points * 1e-30 - 1e-30 * points.min(axis=0)), "ply")
+
+
+@pytest.mark.parametrize("scale", [1e39, 1e200])
+def test_coordinates_beyond_float32_meshes_are_refused(scale: float) -> None:
+    """1e39 is finite in float64 but inf in the float32 GLB; 1e200 broke qhull in the
+    worker. Both are refused when the prompt is read, naming the bound."""
+    points, _ = _cloud()
+    with pytest.raises(InvalidPrompt, match=r"600 coordinates beyond ±1e\+12 .*32-bit floats"):
+        read_prompt(_ply(points * scale, fmt="binary_little_endian", dtype="double"), "ply")
+    assert len(read_prompt(_ply(points * 1e9, dtype="double"), "ply").points) == N
+
+
+def test_obj_with_a_nan_vertex_is_refused_not_repaired() -> None:
+    """trimesh's processing would drop the NaN vertex and its face; the prompt is refused."""
+    obj = b"v 0 0 0\nv 1 0 0\nv 1 1 nan\nv 0 1 0\nf 1 2 3\nf 1 3 4\nf 1 2 4\n"
+    with pytest.raises(InvalidPrompt, match="obj mesh has 1 NaN/inf vertex coordinates"):
+        read_prompt(obj, "obj")
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+def test_ply_with_more_data_than_its_header_declares(fmt: str) -> None:
+    """A header that under-counts would silently lose the rest: refused."""
+    points, _ = _cloud()
+    data = _ply(points, fmt=fmt, declared=N // 2)
+    unit = "lines" if fmt == "ascii" else "bytes"
+    extra = N // 2 if fmt == "ascii" else 12 * (N // 2)
+    with pytest.raises(
+        InvalidPrompt, match=f"PLY holds {extra} more {unit} after the elements .*100 vertex"
+    ):
+        read_prompt(data, "ply")
+    # a newline after the last element is not data
+    assert len(read_prompt(_ply(points, fmt=fmt) + b"\n", "ply").points) == N
+
+
 @pytest.mark.parametrize("fmt", ["obj", "glb", "stl", "off", "gltf", "ply"])
 def test_random_bytes_mesh(fmt: str) -> None:
     garbage = np.random.default_rng(0).bytes(4096)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from worker.pipeline.io import MAX_ABS_COORDINATE
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -79,7 +80,8 @@ def split_parts(
     Returns ``[(mesh, transform), ...]``: mesh vertices (v,3) float64 and faces (f,3) int64
     in the part's own frame; transform (4,4) float64, part frame -> asset. Scene nodes
     first (two or more mesh nodes), else connected components (module docstring).
-    ValueError when there is no triangle, or a coordinate is NaN/inf.
+    ValueError when there is no triangle, or a coordinate is NaN/inf or beyond
+    ±``MAX_ABS_COORDINATE``.
     """
     import trimesh
 
@@ -90,9 +92,10 @@ def split_parts(
     if isinstance(source, trimesh.Scene):
         nodes = _mesh_nodes(source)
         if len(nodes) >= 2:
-            for _, t in nodes:
+            for m, t in nodes:
                 if not np.all(np.isfinite(t)):
                     raise ValueError("a scene node has a NaN/inf transform")
+                _checked(_placed(m, t))  # where the asset will hold it
             return [(_checked(m), t) for m, t in nodes]
         flat = [_placed(m, t) for m, t in nodes]
         if not flat:
@@ -203,4 +206,10 @@ def _checked(mesh: MeshData) -> MeshData:
         raise ValueError("the file holds no triangles")
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError("the mesh has NaN/inf vertex coordinates")
+    largest = float(np.max(np.abs(mesh.vertices)))
+    if largest > MAX_ABS_COORDINATE:
+        raise ValueError(
+            f"the mesh has coordinates beyond ±{MAX_ABS_COORDINATE:.0e} (largest {largest:.3g}); "
+            "meshes are stored as 32-bit floats: recenter or rescale it"
+        )
     return mesh

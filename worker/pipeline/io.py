@@ -42,6 +42,11 @@ __all__ = [
 _SUPPORTED = ", ".join(PROMPT_FORMATS)
 #: Normals shorter than this are "zero length".
 _ZERO_NORMAL = 1e-12
+#: the largest |coordinate| a prompt may have: parts are stored as 32-bit floats (GLB), and
+#: the stages square distances in 64-bit ones; far below both limits
+MAX_ABS_COORDINATE = 1e12
+#: a bounding box smaller than this × max(1, largest |coordinate|) is degenerate
+MIN_RELATIVE_EXTENT = 1e-12
 
 
 @dataclass(frozen=True)
@@ -82,13 +87,16 @@ def read_prompt(
     sample_points: int = 8192,
     seed: int = 0,
     limits: CloudLimits = CloudLimits(),
+    check_points: int | None = None,
 ) -> PointCloud:
     """Parse a prompt blob into a validated :class:`PointCloud`.
 
     data : the file's bytes. fmt : one of ``schemas.prompts.PROMPT_FORMATS`` (a leading dot
     and upper case are accepted). sample_points : points sampled on a mesh prompt's surface
     (seeded by ``seed``, so the same bytes and seed give the same points). A cloud prompt is
-    returned with all its points, not subsampled.
+    returned with all its points, not subsampled. check_points : the sample count checked
+    against ``limits`` for a mesh prompt, when it is not ``sample_points`` (submit checks
+    the count the worker will sample, and samples fewer to be quick).
 
     Returns points (n,3) float64 C-contiguous and normals (n,3) unit float64 or None.
     Raises InvalidPrompt for anything wrong with the input.
@@ -103,21 +111,25 @@ def read_prompt(
             f"prompt is too large: {len(data)} bytes; the limit is {limits.max_bytes} bytes"
         )
     if fmt == "ply":
-        cloud = _read_ply(data, sample_points=sample_points, seed=seed, limits=limits)
+        cloud = _read_ply(
+            data, sample_points=sample_points, seed=seed, limits=limits, check=check_points
+        )
     elif fmt in ("xyz", "txt"):
         cloud = _read_xyz(data, fmt, limits)
     elif fmt in ("npy", "npz"):
         cloud = _read_numpy(data, fmt)
     else:
-        cloud = _read_mesh(data, fmt, sample_points, seed, limits)
+        _check_sample_points(sample_points if check_points is None else check_points, limits)
+        cloud = _sample_mesh(_load_trimesh(data, fmt), sample_points, seed, fmt)
     return validate_cloud(cloud, limits)
 
 
 def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     """Check ``cloud`` against ``limits`` and return a clean copy.
 
-    Rejects NaN/inf in points or normals, too few or too many points, a degenerate
-    (zero-size) bounding box and zero-length normals. Normals are rescaled to unit length.
+    Rejects NaN/inf in points or normals, coordinates beyond ±``MAX_ABS_COORDINATE``,
+    too few or too many points, a degenerate (zero-size) bounding box and zero-length
+    normals. Normals are rescaled to unit length.
     Returns points (n,3) float64 C-contiguous, normals (n,3) float64 C-contiguous or None.
     """
     points = np.ascontiguousarray(cloud.points, dtype=np.float64)
@@ -126,6 +138,13 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     bad = int(np.count_nonzero(~np.isfinite(points)))
     if bad:
         raise InvalidPrompt(f"prompt has {bad} NaN/inf coordinates")
+    too_far = int(np.count_nonzero(np.abs(points) > MAX_ABS_COORDINATE))
+    if too_far:
+        raise InvalidPrompt(
+            f"prompt has {too_far} coordinates beyond ±{MAX_ABS_COORDINATE:.0e} (largest "
+            f"{float(np.max(np.abs(points))):.3g}); meshes are stored as 32-bit floats: "
+            "recenter or rescale the cloud"
+        )
     if n < max(limits.min_points, 1):
         raise InvalidPrompt(
             f"prompt has {n} points; at least {max(limits.min_points, 1)} are needed"
@@ -135,8 +154,14 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
 
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
     scale = max(1.0, float(np.max(np.abs(points))))
-    if extent <= 1e-12 * scale:
+    if extent == 0.0:
         raise InvalidPrompt(f"degenerate prompt: all {n} points coincide (zero-size bounding box)")
+    if extent <= MIN_RELATIVE_EXTENT * scale:
+        raise InvalidPrompt(
+            f"degenerate prompt: its bounding box is {extent:.3g} across; at least "
+            f"{MIN_RELATIVE_EXTENT * scale:.3g} is needed ({MIN_RELATIVE_EXTENT:.0e} × the "
+            "largest |coordinate|, or × 1 for smaller ones): rescale the cloud"
+        )
 
     normals: FloatArray | None = None
     if cloud.normals is not None:
@@ -267,7 +292,9 @@ def _face_list_name(element: _PlyElement) -> str:
     )
 
 
-def _read_ply(data: bytes, *, sample_points: int, seed: int, limits: CloudLimits) -> PointCloud:
+def _read_ply(
+    data: bytes, *, sample_points: int, seed: int, limits: CloudLimits, check: int | None
+) -> PointCloud:
     fmt, elements, body = _parse_ply_header(data)
     vertex = next((e for e in elements if e.name == "vertex"), None)
     if vertex is None:
@@ -282,7 +309,7 @@ def _read_ply(data: bytes, *, sample_points: int, seed: int, limits: CloudLimits
             f"prompt has {vertex.count} points; at most {limits.max_points} are accepted"
         )
     if face is not None:
-        _check_sample_points(sample_points, limits)
+        _check_sample_points(sample_points if check is None else check, limits)
 
     if fmt == "":
         columns, polygons = _read_ply_ascii(data[body:], elements, vertex, face)
@@ -365,7 +392,19 @@ def _read_ply_ascii(
             columns = _ascii_vertex_columns(rows, element, at_end)
         elif element is face:
             polygons = _ascii_polygons(rows, element, at_end)
+    if cursor < len(lines):
+        raise _trailing(elements, f"{len(lines) - cursor} more lines")
     return columns, polygons
+
+
+def _trailing(elements: list[_PlyElement], what: str) -> InvalidPrompt:
+    """Data after the last element: the header's counts are wrong, and a reader that
+    stopped at them would silently lose what follows."""
+    counts = ", ".join(f"{e.count} {e.name}" for e in elements)
+    return InvalidPrompt(
+        f"PLY holds {what} after the elements its header declares ({counts}): "
+        "the header's counts do not match the data"
+    )
 
 
 def _ascii_vertex_columns(
@@ -475,6 +514,8 @@ def _read_ply_binary(
             offset, polygons = _binary_polygons(data, offset, order, element)
         else:
             offset = _skip_binary_element(data, offset, order, element)
+    if data[offset:].strip():  # a final newline some writers add is no data
+        raise _trailing(elements, f"{len(data) - offset} more bytes")
     return columns, polygons
 
 
@@ -696,14 +737,6 @@ def _check_sample_points(sample_points: int, limits: CloudLimits) -> None:
         )
 
 
-def _read_mesh(
-    data: bytes, fmt: str, sample_points: int, seed: int, limits: CloudLimits
-) -> PointCloud:
-    """Load a mesh with trimesh and sample ``sample_points`` points on its surface."""
-    _check_sample_points(sample_points, limits)
-    return _sample_mesh(_load_trimesh(data, fmt), sample_points, seed, fmt)
-
-
 def _make_trimesh(vertices: FloatArray, triangles: IntArray) -> trimesh.Trimesh:
     """A trimesh from vertices (v,3) and triangles (t,3), kept as given (no processing)."""
     import trimesh
@@ -712,18 +745,23 @@ def _make_trimesh(vertices: FloatArray, triangles: IntArray) -> trimesh.Trimesh:
 
 
 def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
-    """Load a mesh from bytes with trimesh, flattening scenes; requires > 0 faces."""
+    """Load a mesh from bytes with trimesh, flattening scenes; requires > 0 faces and
+    finite vertices (checked before trimesh's processing, which would drop NaN/inf
+    vertices and their faces silently)."""
     import trimesh
 
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh")
+        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for bad bytes
         raise InvalidPrompt(f"could not read {fmt} mesh: {exc or type(exc).__name__}") from None
     if not isinstance(loaded, trimesh.Trimesh):
         raise InvalidPrompt(f"could not read {fmt} mesh: got {type(loaded).__name__}, not a mesh")
     if len(loaded.faces) == 0:
         raise InvalidPrompt(f"could not read {fmt} mesh: it has no faces")
-    return loaded
+    bad = int(np.count_nonzero(~np.isfinite(np.asarray(loaded.vertices, dtype=np.float64))))
+    if bad:
+        raise InvalidPrompt(f"{fmt} mesh has {bad} NaN/inf vertex coordinates")
+    return loaded.process()
 
 
 def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> PointCloud:

@@ -1,0 +1,179 @@
+"""Ordinary mistakes on the command line and in the environment: exit 2 and one line that
+names the problem, never a traceback, and nothing written."""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas.errors import InvalidPrompt, InvalidRequest
+from schemas.requests import GenerateRequest
+from worker.cli import main
+from worker.client import Client, parse_id
+from worker.config import ConfigError, Settings
+from worker.pipeline.samples import sample_surface, write_ply
+from worker.pipeline.samples import table as table_mesh
+
+
+@pytest.fixture
+def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    for name in [k for k in __import__("os").environ if k.startswith("MESHRAG_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("MESHRAG_HOME", str(tmp_path / "home"))
+    return tmp_path / "home"
+
+
+@pytest.fixture
+def cloud(tmp_path: Path) -> Path:
+    path = tmp_path / "table.ply"
+    path.write_bytes(write_ply(sample_surface(table_mesh(0), 2048, seed=0)))
+    return path
+
+
+def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith("meshrag: "), err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("option", "needles"),
+    [
+        (["--batch-size", "0"], ["batch_size", "greater than or equal to 1", "(got 0)"]),
+        (["--seed", "-1"], ["seed", "(got -1)"]),
+        (["--priority", "10"], ["priority", "less than or equal to 9"]),
+        (["--prune", "nan"], ["prune"]),
+        (["--segmenter", ""], ["segmenter", "at least 1 character"]),
+        (["--asset", "not-a-uuid"], ["asset id 'not-a-uuid' is not an id"]),
+    ],
+)
+def test_generate_option_out_of_range_exits_2(
+    home: Path,
+    cloud: Path,
+    capsys: pytest.CaptureFixture[str],
+    option: list[str],
+    needles: list[str],
+) -> None:
+    _fails(capsys, ["generate", str(cloud), "--quiet", *option], *needles)
+    with Client(Settings.from_env()).rt.db.session() as s:  # no job, no asset
+        from storage.models import Asset, Job
+
+        assert s.query(Job).count() == 0 and s.query(Asset).count() == 0
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["status", "xyz"],
+        ["history", "xyz"],
+        ["export", "xyz", "--out", "x.glb"],
+        ["cancel", "xyz"],
+        ["edit", "xyz", "--remove-part", "0"],
+    ],
+)
+def test_a_malformed_id_exits_2_naming_it(
+    home: Path, capsys: pytest.CaptureFixture[str], argv: list[str]
+) -> None:
+    _fails(capsys, argv, "'xyz' is not an id")
+
+
+def test_edit_base_that_is_not_a_version_number(
+    home: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    asset = str(uuid.uuid4())
+    _fails(capsys, ["edit", asset, "--base", "abc", "--remove-part", "0"], "--base 'abc'")
+    _fails(capsys, ["edit", asset, "--base", "0", "--remove-part", "0"], "start at 1")
+
+
+@pytest.mark.parametrize(
+    ("env", "needle"),
+    [
+        ({"MESHRAG_MAX_POINTS": "abc"}, "MESHRAG_MAX_POINTS must be a whole number, not 'abc'"),
+        ({"MESHRAG_MAX_POINTS": "-5"}, "MESHRAG_MAX_POINTS must be >= 64, not '-5'"),
+        ({"MESHRAG_PART_LEASE_S": "inf"}, "MESHRAG_PART_LEASE_S must be a finite number"),
+        ({"MESHRAG_MAX_PROMPT_MB": "0"}, "MESHRAG_MAX_PROMPT_MB must be > 0"),
+        ({"MESHRAG_CROSS_JOB": "maybe"}, "MESHRAG_CROSS_JOB must be 0 or 1"),
+    ],
+)
+def test_bad_environment_names_the_variable(
+    home: Path,
+    cloud: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    env: dict[str, str],
+    needle: str,
+) -> None:
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(ConfigError, match=needle):
+        Settings.from_env()
+    _fails(capsys, ["generate", str(cloud), "--quiet"], "configuration: " + needle)
+
+
+def test_parse_id() -> None:
+    job = uuid.uuid4()
+    assert parse_id(job, "job") is job and parse_id(f" {job} ", "job") == job
+    with pytest.raises(InvalidRequest, match="job id 'nope' is not an id"):
+        parse_id("nope", "job")
+
+
+def test_client_refuses_a_malformed_id(home: Path) -> None:
+    client = Client(Settings.from_env())
+    with pytest.raises(InvalidRequest, match="job id 'xyz'"):
+        client.status("xyz")
+    with pytest.raises(InvalidRequest, match="asset id 'xyz'"):
+        client.history("xyz")
+
+
+def test_infinite_config_value_is_refused_at_the_schema(cloud: Path) -> None:
+    """JSON has no inf: stored, it would reach the worker as null and fail the job there."""
+    from schemas.blobs import BlobRef
+    from schemas.prompts import PointCloudPrompt
+
+    prompt = PointCloudPrompt(blob=BlobRef(key="0" * 64, size=1), format="ply")
+    for field in ("segmenter_config", "generator_config"):
+        with pytest.raises(ValueError, match=r"concavity is inf: a config holds finite"):
+            GenerateRequest(prompt=prompt, **{field: {"concavity": float("inf")}})
+    with pytest.raises(ValueError, match=r"a\.b\[1\] is nan"):
+        GenerateRequest(prompt=prompt, generator_config={"a": {"b": [1.0, float("nan")]}})
+    assert GenerateRequest(prompt=prompt, generator_config={"concavity": 0.1})
+
+
+def test_mesh_sample_count_above_the_limit_is_refused_at_submit(
+    home: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Submit samples fewer points to be quick, but checks the count the worker will sample."""
+    import trimesh
+
+    monkeypatch.setenv("MESHRAG_MAX_POINTS", "3000")
+    client = Client(Settings.from_env())
+    box = tmp_path / "box.obj"
+    box.write_text(trimesh.creation.box().export(file_type="obj"))
+    with pytest.raises(InvalidPrompt, match="sample_points=5000 is out of range"):
+        client.upload_prompt(box, sample_points=5000)
+    assert client.upload_prompt(box, sample_points=3000).sample_points == 3000
+    # a cloud is not sampled: its count is checked, not sample_points
+    cloud = tmp_path / "cloud.npy"
+    np.save(cloud, np.random.default_rng(0).normal(size=(500, 3)))
+    assert client.upload_prompt(cloud, sample_points=5000).sample_points == 5000
+
+
+def test_export_to_a_directory_is_refused_and_leaves_nothing(
+    home: Path, cloud: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    client = Client(Settings.from_env())
+    assert main(["generate", str(cloud), "--quiet", "--json"]) == 0
+    import json
+
+    asset = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["asset"]
+    target = tmp_path / "adir.ply"
+    target.mkdir()
+    with pytest.raises(InvalidRequest, match="is a directory"):
+        client.export(asset, target)
+    assert list(tmp_path.glob("*.part")) == []
