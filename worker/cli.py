@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import os
+import signal
 import sys
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -138,6 +141,41 @@ def _summary(st: JobStatus, out: Path | None) -> dict[str, Any]:
     }
 
 
+@contextlib.contextmanager
+def _interrupt_on_sigterm() -> Iterator[None]:
+    """SIGTERM (a terminal closed, ``kill``) is handled like Ctrl-C inside the block."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, interrupt)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _stop_job(client: Any, job_id: uuid.UUID, noun: str) -> int:
+    """Ctrl-C or SIGTERM while an embedded job runs: cancel it and wait until its thread
+    stops (at its next stage or batch), so it is not left running nor finished behind the
+    user's back. A second interrupt exits at once; ``meshrag reap`` then fails the job."""
+    print(f"meshrag: interrupted: stopping {noun} {job_id} …", file=sys.stderr)
+    try:
+        with _interrupt_on_sigterm():
+            client.cancel(job_id)
+            st = client.wait(job_id, timeout=3600)
+    except KeyboardInterrupt:
+        print(f"meshrag: {noun} {job_id} left running", file=sys.stderr)
+        os._exit(130)
+    done = f" as version {st.result.version}" if st.result else ""
+    print(f"meshrag: {noun} {job_id} {st.state.value}{done}", file=sys.stderr)
+    return 130
+
+
 def _run_here(
     args: argparse.Namespace,
     make_request: Callable[[argparse.Namespace, Any], Any],
@@ -149,15 +187,23 @@ def _run_here(
     follow it, export ``--out``, and print the summary (``--json``: one line)."""
     settings = dataclasses.replace(Settings.from_env(), broker_url=None, result_backend=None)
     client = _client(settings)
+    from worker.client import export_format
+
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        export_format(out)  # a bad --out is refused before the job runs, not after
     job_id = client.submit(make_request(args, client))
-    st = _follow(client, job_id, show=not args.quiet)
+    with _interrupt_on_sigterm():
+        try:
+            st = _follow(client, job_id, show=not args.quiet)
+        except KeyboardInterrupt:
+            return _stop_job(client, job_id, noun)
     if st.state is not JobState.succeeded or st.result is None:
         msg = st.error.message if st.error else st.state.value
         print(f"meshrag: {noun} {job_id} {st.state.value}: {msg}", file=sys.stderr)
         if args.json:
             print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
         return 1
-    out = Path(args.out) if args.out else None
     if out is not None:
         client.export(st.result.asset_id, out, version=st.result.version)
     summary = _summary(st, out)
@@ -473,12 +519,21 @@ def cmd_worker(args: argparse.Namespace) -> int:
         "--without-gossip",
         "--without-mingle",
     ]
-    if args.hostname:
-        argv += ["--hostname", args.hostname]
+    # Celery names every worker celery@host unless told: two on one host would answer
+    # `health` (and Flower) as one. The default is unique per process.
+    argv += ["--hostname", args.hostname or default_hostname(queues)]
     if args.events:
         argv.append("--task-events")
     app.worker_main(argv)
     return 0
+
+
+def default_hostname(queues: list[str]) -> str:
+    """A worker's node name when ``--hostname`` is not given: its queues and process id
+    at this host (``front-4242@%h``; Celery fills in ``%h``)."""
+    import os
+
+    return f"{'+'.join(queues)}-{os.getpid()}@%h"
 
 
 def _json_option(text: str | None, flag: str) -> dict[str, Any] | None:
@@ -870,7 +925,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--concurrency", type=int, default=1)
     p.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
     p.add_argument("--loglevel", default="info")
-    p.add_argument("--hostname")
+    p.add_argument("--hostname", help="the node name (default: QUEUES-PID@host, unique per worker)")
     p.add_argument("--events", action="store_true", help="send task events (for Flower)")
     p.add_argument(
         "--gpus",
@@ -968,6 +1023,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValidationError as exc:  # an option out of range, caught by the request's schema
         print(f"meshrag: invalid_request: {_validation_message(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # waiting (status --wait …): a distributed job runs on
+        print("meshrag: interrupted", file=sys.stderr)
+        return 130
     except (TimeoutError, FileNotFoundError, IsADirectoryError) as exc:
         print(f"meshrag: {exc}", file=sys.stderr)
         return 2

@@ -503,14 +503,12 @@ class Client:
     ) -> Path:
         """Write a version (head by default) as GLB, OBJ or PLY, chosen by ``out``'s suffix."""
         out = Path(out)
-        fmt = (fmt or out.suffix.lstrip(".") or "glb").lower()
+        fmt = export_format(out, fmt)
         with self.rt.db.session() as s:
             v = repo.get_version(s, parse_id(asset_id, "asset"), version)
             mesh_key = v.mesh_key
         glb = self.rt.blobs.get(mesh_key)
         data = glb if fmt == "glb" else _convert_glb(glb, fmt)
-        if out.is_dir():
-            raise InvalidRequest(f"cannot export to {str(out)!r}: it is a directory; name a file")
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".part")
         try:
@@ -522,13 +520,25 @@ class Client:
         return out
 
 
+EXPORT_FORMATS = ("glb", "obj", "ply")
+
+
+def export_format(out: Path, fmt: str | None = None) -> str:
+    """The format an export to ``out`` writes (``fmt``, else its suffix, else glb);
+    InvalidRequest for another format or a directory."""
+    fmt = (fmt or out.suffix.lstrip(".") or "glb").lower()
+    if fmt not in EXPORT_FORMATS:
+        raise InvalidRequest(f"cannot export as {fmt!r}; use {', '.join(EXPORT_FORMATS)}")
+    if out.is_dir():
+        raise InvalidRequest(f"cannot export to {str(out)!r}: it is a directory; name a file")
+    return fmt
+
+
 def _convert_glb(glb: bytes, fmt: str) -> bytes:
     import io
 
     import trimesh
 
-    if fmt not in ("obj", "ply"):
-        raise InvalidRequest(f"cannot export as {fmt!r}; use glb, obj or ply")
     scene: Any = trimesh.load(io.BytesIO(glb), file_type="glb")
     mesh = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
     data = mesh.export(file_type=fmt)

@@ -35,21 +35,13 @@ class Cluster:
         concurrency: int = 1,
         pool: str = "prefork",
     ) -> None:
-        """Start a worker for ``queues``; ``app`` is a Celery app path (default: meshrag's)."""
-        host = f"{name}-{uuid.uuid4().hex[:6]}@%h"
-        common = [
-            "--concurrency",
-            str(concurrency),
-            "--pool",
-            pool,
-            "--hostname",
-            host,
-            "--loglevel",
-            "info",
-        ]
+        """Start a worker for ``queues``; ``app`` is a Celery app path (default: meshrag's,
+        started as the README says, so with the node name ``meshrag worker`` gives it)."""
+        common = ["--concurrency", str(concurrency), "--pool", pool, "--loglevel", "info"]
         if app is None:
             argv = [sys.executable, "-m", "worker.cli", "worker", "--queues", queues, *common]
         else:
+            common += ["--hostname", f"{name}-{uuid.uuid4().hex[:6]}@%h"]
             argv = [
                 sys.executable,
                 "-m",

@@ -104,9 +104,11 @@ def metrics_text(rt: Any, window_s: float = 3600.0) -> str:
     for state in ("queued", "running", "succeeded", "failed", "canceled"):
         lines.append(f'meshrag_jobs{{state="{state}"}} {int(counts.get(state, 0))}')
     sums: dict[str, float] = {}
+    counts_per_stage: dict[str, int] = {}  # jobs that ran the stage (not every job aligns)
     for (stages,) in recent:
         for stage, seconds in (stages or {}).items():
             sums[stage] = sums.get(stage, 0.0) + float(seconds)
+            counts_per_stage[stage] = counts_per_stage.get(stage, 0) + 1
     lines += [
         "# HELP meshrag_stage_seconds Compute seconds per stage, jobs finished in the last "
         f"{window_s:.0f} s.",
@@ -114,7 +116,7 @@ def metrics_text(rt: Any, window_s: float = 3600.0) -> str:
     ]
     for stage, total in sorted(sums.items()):
         lines.append(f'meshrag_stage_seconds_sum{{stage="{stage}"}} {total:.6f}')
-        lines.append(f'meshrag_stage_seconds_count{{stage="{stage}"}} {len(recent)}')
+        lines.append(f'meshrag_stage_seconds_count{{stage="{stage}"}} {counts_per_stage[stage]}')
     if not rt.settings.embedded:
         lines += [
             "# HELP meshrag_queue_depth Messages waiting per queue.",

@@ -212,8 +212,9 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
 
 @app.task(name=TASK_GENERATE, bind=True)
 def generate_parts(self: Any, job_id: str, batch: int) -> dict[str, Any]:
-    """Never raises for a bad part; a transient error retries the batch, any other
-    infrastructure error fails the chord (and so the job, by the error callback)."""
+    """Never raises for a bad part; a transient error retries the batch. Any other error
+    (a generator that cannot be built, a bug) fails the job with its own message here,
+    then fails the chord (whose error callback would only name the chord's dependency)."""
     from worker.logs import job_context
 
     started = time.perf_counter()
@@ -222,6 +223,8 @@ def generate_parts(self: Any, job_id: str, batch: int) -> dict[str, Any]:
             return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
     except Exception as exc:
         _retry_transient(self, exc)
+        with job_context(job_id):
+            service.fail(runtime(), uuid.UUID(job_id), exc)
         raise
 
 

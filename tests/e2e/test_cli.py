@@ -193,3 +193,45 @@ def test_edit_removes_a_part_and_refuses_a_stale_base(tmp_path: Path, chair_ply:
     assert (branch["version"], branch["parent"]) == (3, 1)
     unknown = meshrag(home, "edit", asset, "--remove-part", "nope", check=False)
     assert unknown.returncode == 2 and "part 'nope' is not in version 2" in unknown.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_interrupted_generate_stops_its_job(tmp_path: Path, chair_ply: Path, sig: str) -> None:
+    """Ctrl-C (or SIGTERM) during an embedded `generate`: the job is canceled and waited
+    for, so it is neither left running nor finished behind the user's back; exit 130, no
+    traceback."""
+    import re
+    import signal
+    import time
+
+    home = tmp_path / "home"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHRAG_")}
+    env["MESHRAG_HOME"] = str(home)
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "worker.cli", "generate", str(chair_ply), "--json"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+        )
+        deadline = time.monotonic() + 120
+        while "meshrag: segment" not in log.read_text():  # the job is running
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.02)
+        proc.send_signal(getattr(signal, sig))
+        out, _ = proc.communicate(timeout=120)
+    stderr = log.read_text()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "interrupted: stopping job" in stderr
+    job_id = re.search(r"stopping job ([0-9a-f-]{36})", stderr)
+    assert job_id is not None
+    from schemas import JobState
+    from worker.client import Client
+    from worker.config import Settings
+
+    st = Client(Settings.from_env({"MESHRAG_HOME": str(home)})).status(job_id.group(1))
+    assert st.state in (JobState.canceled, JobState.succeeded), st  # finalize may win
+    assert f"job {job_id.group(1)} {st.state.value}" in stderr
+    assert out == ""  # no summary line: the command did not complete

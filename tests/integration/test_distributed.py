@@ -181,7 +181,7 @@ def test_header_task_error_runs_the_error_callback(
     dclient: Client, cluster: Cluster, chair_ply: Path
 ) -> None:
     """The blob store loses a job's segmentation between plan and generate: the generate
-    task raises, the chord's error callback marks the job failed with the reason."""
+    task fails the job with the reason (the chord's error callback then finds it failed)."""
     import time
 
     from storage.blobs import LocalBlobStore
@@ -206,8 +206,25 @@ def test_header_task_error_runs_the_error_callback(
     st = dclient.wait(job, timeout=120)
     assert st.state is JobState.failed
     assert st.error is not None and seg_key in st.error.message
+    assert "ChordError" not in st.error.message and st.error.stage == "generate"
     with dclient.rt.db.session() as s:
         assert s.query(AssetVersion).filter(AssetVersion.job_id == job).count() == 0
+
+
+def test_a_generator_that_cannot_be_built_fails_the_job_with_its_own_message(
+    dclient: Client, chair_ply: Path
+) -> None:
+    """No CUDA or no weights here: the plugin's ModelUnavailable is the job's error, as in
+    embedded mode, not the chord's "Dependency … raised …"."""
+    prompt = dclient.upload_prompt(chair_ply)
+    job = dclient.submit(
+        GenerateRequest(prompt=prompt, segmenter="whole", generator="meshanything_v2")
+    )
+    st = dclient.wait(job, timeout=120)
+    assert st.state is JobState.failed and st.error is not None
+    assert st.error.message.startswith("meshanything_v2"), st.error.message
+    assert "ChordError" not in st.error.message and "Dependency" not in st.error.message
+    assert st.error.code.value == "generation_failed", st.error
 
 
 def test_image_and_text_jobs_run_distributed(dclient: Client, tmp_path: Path) -> None:

@@ -177,3 +177,17 @@ def test_export_to_a_directory_is_refused_and_leaves_nothing(
     with pytest.raises(InvalidRequest, match="is a directory"):
         client.export(asset, target)
     assert list(tmp_path.glob("*.part")) == []
+
+
+@pytest.mark.parametrize(
+    ("out", "needle"), [("x.stl", "cannot export as 'stl'"), (".", "directory")]
+)
+def test_bad_out_is_refused_before_the_job_runs(
+    home: Path, cloud: Path, capsys: pytest.CaptureFixture[str], out: str, needle: str
+) -> None:
+    """Refused after the job, the version would exist while the command reports failure."""
+    _fails(capsys, ["generate", str(cloud), "--quiet", "--out", out], needle)
+    with Client(Settings.from_env()).rt.db.session() as s:
+        from storage.models import Job
+
+        assert s.query(Job).count() == 0

@@ -147,6 +147,14 @@ def test_health_and_metrics_embedded(settings: Settings, chair_ply: Path) -> Non
     text = metrics_text(client.rt)
     assert 'meshrag_jobs{state="succeeded"} 1' in text
     assert 'meshrag_stage_seconds_count{stage="generate"} 1' in text
+    # a stage's count is the jobs that ran it: only the text job lifted
+    text_job = client.submit(
+        GenerateRequest(prompt=client.text_prompt("a chair"), segmenter="whole")
+    )
+    assert client.wait(text_job, 60).state is JobState.succeeded
+    text = metrics_text(client.rt)
+    assert 'meshrag_stage_seconds_count{stage="generate"} 2' in text
+    assert 'meshrag_stage_seconds_count{stage="lift"} 1' in text
     broken = Runtime(
         dataclasses.replace(settings, database_url="postgresql+psycopg://nobody@127.0.0.1:1/none")
     )
