@@ -41,7 +41,7 @@ from typing import Any, Protocol, runtime_checkable
 from urllib.parse import unquote, urlsplit
 
 from schemas.blobs import BlobRef
-from schemas.errors import NotFound
+from schemas.errors import MeshragError, NotFound
 
 __all__ = [
     "ENDPOINT_ENV",
@@ -70,6 +70,31 @@ class CorruptBlob(ValueError):
 class BlobStoreUnavailable(ConnectionError):
     """The blob store could not be reached (connection refused or reset, a timeout, a
     throttling or 5xx answer): a transient error, which tasks retry with backoff."""
+
+
+class BlobStoreDenied(MeshragError):
+    """The blob store refused us: no credentials, or credentials it does not accept. Not
+    transient (retrying does not help): the message names the store and what to set."""
+
+
+#: credential errors (class names, botocore's) and S3 error codes that mean "denied"
+_DENIED = {"NoCredentialsError", "PartialCredentialsError", "CredentialRetrievalError"}
+_DENIED_CODES = {"InvalidAccessKeyId", "SignatureDoesNotMatch", "AccessDenied", "ExpiredToken"}
+
+
+def _denied(exc: BaseException) -> bool:
+    seen: set[int] = set()
+    err: BaseException | None = exc
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, PermissionError) or any(
+            c.__name__ in _DENIED for c in type(err).__mro__
+        ):
+            return True
+        if str(getattr(err, "response", {}).get("Error", {}).get("Code", "")) in _DENIED_CODES:
+            return True
+        err = err.__cause__ or err.__context__
+    return False
 
 
 #: exception class names (anywhere in an error's MRO) that mean the store is unreachable:
@@ -418,6 +443,12 @@ class FsspecBlobStore:
             if _unreachable(exc):
                 raise BlobStoreUnavailable(
                     f"blob store {self.url} unavailable ({what} {key}): {type(exc).__name__}: {exc}"
+                ) from exc
+            if _denied(exc):
+                raise BlobStoreDenied(
+                    f"blob store {self.url} refused {what} {key}: {type(exc).__name__}: {exc}; "
+                    "set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (or a profile) that this "
+                    "store accepts"
                 ) from exc
             raise
 

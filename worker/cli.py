@@ -483,8 +483,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         print("meshrag: a worker needs MESHRAG_BROKER_URL", file=sys.stderr)
         return 2
     from worker.app import QUEUES
+    from worker.logs import log_format
     from worker.tasks import app
 
+    log_format()  # a bad MESHRAG_LOG_FORMAT stops here, not silently in Celery's logging hook
     queues = [q.strip() for q in args.queues.split(",") if q.strip()]
     unknown = sorted(set(queues) - set(QUEUES))
     if unknown:
@@ -548,6 +550,17 @@ def _json_option(text: str | None, flag: str) -> dict[str, Any] | None:
     return value
 
 
+def _sweep_sizes(text: str) -> list[int]:
+    """``--sweep 1,4,8``: batch sizes, each >= 1."""
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise InvalidRequest(f"--sweep {text!r}: give batch sizes as numbers, e.g. 1,4,8") from None
+    if any(n < 1 for n in sizes):
+        raise InvalidRequest(f"--sweep {text!r}: batch sizes are >= 1")
+    return sizes
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -564,6 +577,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not paths:
         print(f"meshrag: no meshes in {folder}", file=sys.stderr)
         return 2
+    _sweep_sizes(args.sweep)  # a bad --sweep is refused before the evaluation, not after
     from worker.pipeline.generate import GENERATORS
     from worker.pipeline.segment import SEGMENTERS
 
@@ -607,7 +621,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             )
         except (ValueError, MeshragError) as exc:
             print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
-    sizes = [int(s) for s in args.sweep.split(",") if s.strip()]
+    sizes = _sweep_sizes(args.sweep)
     swept = paths[: args.sweep_objects] if args.sweep_objects > 0 else paths
     if sizes:
         report.sweep = batch_sweep(
@@ -983,8 +997,13 @@ def parser() -> argparse.ArgumentParser:
         action="append",
         help="front, back, left, right, top or bottom (repeatable; default: front, top, left)",
     )
-    p.add_argument("--azimuth", type=float, help="a view at these angles too (degrees)")
-    p.add_argument("--elevation", type=float)
+    p.add_argument(
+        "--azimuth",
+        type=float,
+        help="a view at these angles (degrees), with --elevation: added to the --view ones; "
+        "without --view it replaces the default views",
+    )
+    p.add_argument("--elevation", type=float, help="degrees (see --azimuth)")
     p.add_argument("--mode", default="shaded", choices=["shaded", "silhouette", "depth"])
     p.add_argument("--size", type=int, default=512, help="image width and height in pixels")
     p.add_argument("--projection", default="orthographic", choices=["orthographic", "perspective"])

@@ -64,7 +64,9 @@ def load_mesh(path: Path) -> MeshData:
 
 def find_meshes(folder: Path) -> list[Path]:
     if not folder.is_dir():
-        raise ValueError(f"{folder} is not a directory")
+        from schemas.errors import InvalidRequest
+
+        raise InvalidRequest(f"{folder} is not a directory of meshes")
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
 
 

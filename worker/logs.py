@@ -56,21 +56,42 @@ class TextFormatter(logging.Formatter):
         return super().format(record)
 
 
-def configure(fmt: str | None = None, stream: object = None) -> logging.Handler:
-    """Attach one handler to the ``meshrag`` logger (idempotent: an earlier one is replaced)."""
+def log_format(fmt: str | None = None) -> str:
+    """``fmt``, else ``MESHRAG_LOG_FORMAT``, else text; ConfigError unless json or text."""
+    from worker.config import ConfigError
+
+    fmt = (fmt or os.environ.get("MESHRAG_LOG_FORMAT") or "text").strip().lower()
+    if fmt not in ("json", "text"):
+        raise ConfigError(f"MESHRAG_LOG_FORMAT must be json or text, got {fmt!r}")
+    return fmt
+
+
+def _formatter(fmt: str) -> logging.Formatter:
     import time
 
-    fmt = (fmt or os.environ.get("MESHRAG_LOG_FORMAT") or "text").lower()
-    if fmt not in ("json", "text"):
-        raise ValueError(f"MESHRAG_LOG_FORMAT must be json or text, got {fmt!r}")
-    handler = logging.StreamHandler(stream or sys.stderr)  # type: ignore[arg-type]
-    handler.addFilter(JobFilter())
     if fmt == "json":
         formatter: logging.Formatter = JsonFormatter()
         formatter.converter = time.gmtime
-    else:
-        formatter = TextFormatter("%(asctime)s %(levelname)s%(jobtag)s %(name)s: %(message)s")
-    handler.setFormatter(formatter)
+        return formatter
+    return TextFormatter("%(asctime)s %(levelname)s%(jobtag)s %(name)s: %(message)s")
+
+
+def json_everywhere(logger: logging.Logger) -> None:
+    """With ``MESHRAG_LOG_FORMAT=json``, ``logger``'s handlers (Celery's, for its own
+    "Task … received/succeeded" lines) write the same JSON lines as meshrag's."""
+    if log_format() != "json":
+        return
+    for handler in logger.handlers:
+        handler.setFormatter(_formatter("json"))
+        handler.addFilter(JobFilter())
+
+
+def configure(fmt: str | None = None, stream: object = None) -> logging.Handler:
+    """Attach one handler to the ``meshrag`` logger (idempotent: an earlier one is replaced)."""
+    fmt = log_format(fmt)
+    handler = logging.StreamHandler(stream or sys.stderr)  # type: ignore[arg-type]
+    handler.addFilter(JobFilter())
+    handler.setFormatter(_formatter(fmt))
     logger = logging.getLogger("meshrag")
     for old in [h for h in logger.handlers if getattr(h, "_meshrag", False)]:
         logger.removeHandler(old)

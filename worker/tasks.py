@@ -73,10 +73,12 @@ def runtime() -> Runtime:
 
 
 @after_setup_logger.connect
-def _job_logs(**_: Any) -> None:
-    from worker.logs import configure
+def _job_logs(logger: logging.Logger | None = None, **_: Any) -> None:
+    from worker.logs import configure, json_everywhere
 
     configure()
+    if logger is not None:
+        json_everywhere(logger)
 
 
 @worker_process_init.connect

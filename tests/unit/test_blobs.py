@@ -444,3 +444,38 @@ def test_an_unreachable_s3_store_is_a_named_transient_error(
     up = FsspecBlobStore(f"s3://{BUCKET}/up")
     with pytest.raises(NotFound):
         up.get("0" * 64)
+
+
+def test_s3_credential_errors_are_named_not_retried(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No credentials (botocore's NoCredentialsError), a refusal (s3fs turns AccessDenied
+    into PermissionError) or a key the store does not know: BlobStoreDenied naming the
+    store and what to set, not a traceback and not a transient error (tasks would retry
+    it for nothing)."""
+    from botocore.exceptions import ClientError, NoCredentialsError
+
+    from storage.blobs import BlobStoreDenied
+    from worker.tasks import transient_errors
+
+    class RefusingFs:
+        def pipe_file(self, *_: Any, **__: Any) -> None:
+            raise NoCredentialsError()
+
+        def cat_file(self, *_: Any) -> bytes:
+            raise PermissionError("Access Denied")
+
+        def invalidate_cache(self, *_: Any) -> None:
+            pass
+
+        def exists(self, *_: Any) -> bool:
+            error = {"Error": {"Code": "InvalidAccessKeyId", "Message": "unknown key"}}
+            raise ClientError(error, "HeadObject")  # type: ignore[arg-type]
+
+    store = FsspecBlobStore(f"s3://{BUCKET}/refusing")
+    monkeypatch.setattr(store, "fs", RefusingFs())
+    with pytest.raises(BlobStoreDenied, match=rf"blob store s3://{BUCKET}/refusing refused put"):
+        store.put(b"data")
+    with pytest.raises(BlobStoreDenied, match="AWS_ACCESS_KEY_ID") as info:
+        store.get("0" * 64)
+    assert not isinstance(info.value, transient_errors())
+    with pytest.raises(BlobStoreDenied, match="InvalidAccessKeyId"):
+        store.exists("0" * 64)

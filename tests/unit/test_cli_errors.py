@@ -191,3 +191,14 @@ def test_bad_out_is_refused_before_the_job_runs(
         from storage.models import Job
 
         assert s.query(Job).count() == 0
+
+
+def test_eval_of_a_missing_folder_or_a_bad_sweep_exits_2(
+    home: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _fails(capsys, ["eval", str(tmp_path / "nowhere")], "is not a directory of meshes")
+    _fails(capsys, ["eval-edit", str(tmp_path / "nowhere")], "is not a directory of meshes")
+    import trimesh
+
+    (tmp_path / "box.obj").write_text(trimesh.creation.box().export(file_type="obj"))
+    _fails(capsys, ["eval", str(tmp_path), "--sweep", "1,x"], "--sweep '1,x'")

@@ -752,8 +752,11 @@ def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
 
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many kinds for bad bytes
-        raise InvalidPrompt(f"could not read {fmt} mesh: {exc or type(exc).__name__}") from None
+    except Exception as exc:  # trimesh raises many kinds for bad bytes, some cryptic
+        raise InvalidPrompt(
+            f"could not read {fmt} mesh: the file is malformed or truncated "
+            f"({type(exc).__name__}: {exc})"
+        ) from None
     if not isinstance(loaded, trimesh.Trimesh):
         raise InvalidPrompt(f"could not read {fmt} mesh: got {type(loaded).__name__}, not a mesh")
     if len(loaded.faces) == 0:
