@@ -82,19 +82,29 @@ _DENIED = {"NoCredentialsError", "PartialCredentialsError", "CredentialRetrieval
 _DENIED_CODES = {"InvalidAccessKeyId", "SignatureDoesNotMatch", "AccessDenied", "ExpiredToken"}
 
 
-def _denied(exc: BaseException) -> bool:
+def _causes(exc: BaseException) -> Iterator[BaseException]:
+    """``exc``, then what caused it (``__cause__``, else ``__context__``), each once."""
     seen: set[int] = set()
     err: BaseException | None = exc
     while err is not None and id(err) not in seen:
         seen.add(id(err))
-        if isinstance(err, PermissionError) or any(
-            c.__name__ in _DENIED for c in type(err).__mro__
-        ):
-            return True
-        if str(getattr(err, "response", {}).get("Error", {}).get("Code", "")) in _DENIED_CODES:
-            return True
+        yield err
         err = err.__cause__ or err.__context__
-    return False
+
+
+def _s3_code(err: BaseException) -> str:
+    """The S3 error code of a botocore ClientError (``""`` for anything else)."""
+    return str(getattr(err, "response", {}).get("Error", {}).get("Code", ""))
+
+
+def _denied(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what caused it) says the store refused our credentials."""
+    return any(
+        isinstance(err, PermissionError)
+        or any(c.__name__ in _DENIED for c in type(err).__mro__)
+        or _s3_code(err) in _DENIED_CODES
+        for err in _causes(exc)
+    )
 
 
 #: exception class names (anywhere in an error's MRO) that mean the store is unreachable:
@@ -114,19 +124,12 @@ _RETRYABLE_CODES = {"SlowDown", "ServiceUnavailable", "InternalError", "RequestT
 def _unreachable(exc: BaseException) -> bool:
     """Whether ``exc`` (or what caused it) says the store is down rather than the request
     bad: a network error, or an S3 answer asking to come back later."""
-    seen: set[int] = set()
-    err: BaseException | None = exc
-    while err is not None and id(err) not in seen:
-        seen.add(id(err))
-        if isinstance(err, (ConnectionError, TimeoutError)):
-            return True
-        if any(c.__name__ in _UNREACHABLE for c in type(err).__mro__):
-            return True
-        code = str(getattr(err, "response", {}).get("Error", {}).get("Code", ""))
-        if code in _RETRYABLE_CODES:
-            return True
-        err = err.__cause__ or err.__context__
-    return False
+    return any(
+        isinstance(err, (ConnectionError, TimeoutError))
+        or any(c.__name__ in _UNREACHABLE for c in type(err).__mro__)
+        or _s3_code(err) in _RETRYABLE_CODES
+        for err in _causes(exc)
+    )
 
 
 class InvalidBlobKey(ValueError):
