@@ -678,3 +678,57 @@ def test_the_light_client_does_not_import_torch_for_these_plugins() -> None:
 def test_content_before_eos_drops_a_leading_bos() -> None:
     row = np.array([0, 3, 4, 5, 1, 7])
     np.testing.assert_array_equal(tokens_before_eos(row, 1, 132, leading=(0,)), [3, 4, 5])
+
+
+class SharedRngNetwork:
+    """Like the upstream adapters: the whole batch is sampled from torch's global
+    generator, seeded with the first row's seed. Rows are random tokens, recorded."""
+
+    shares_rng = True
+
+    def __init__(self) -> None:
+        self.calls: list[int] = []  # rows per call
+        self.rows: list[list[int]] = []
+
+    def generate(
+        self,
+        points: torch.Tensor,
+        *,
+        max_new_tokens: int,
+        temperature: float,
+        top_k: int,
+        top_p: float,
+        seeds: Sequence[int],
+    ) -> torch.Tensor:
+        torch.manual_seed(seeds[0])
+        tokens = torch.randint(0, bpt.EOS, (points.shape[0], 12))
+        self.calls.append(points.shape[0])
+        self.rows += tokens.tolist()
+        return tokens
+
+
+@pytest.mark.parametrize("isolate", [True, False])
+def test_a_shared_generator_network_runs_sampled_rows_alone(isolate: bool) -> None:
+    """With ``isolate_rows`` (the default) a part's sampled tokens are the same alone and in
+    a batch, as the service's cross-job batching needs; without it, one call per batch."""
+    network = SharedRngNetwork()
+    config = BptConfig(
+        device="cpu", weights=None, temperature=1.0, max_new_tokens=12, isolate_rows=isolate
+    )
+    generator = bpt.BptGenerator(config, network=network)
+    generator.generate([PARTS[1]], seeds=[11])
+    outcomes = generator.generate(PARTS, seeds=[3, 11, 4])
+    assert len(outcomes) == 3
+    alone, in_batch = network.rows[0], network.rows[2]
+    if isolate:
+        assert network.calls == [1, 1, 1, 1] and in_batch == alone
+    else:
+        assert network.calls == [1, 3] and in_batch != alone
+    assert BptConfig().isolate_rows  # on unless turned off
+
+
+def test_greedy_rows_of_a_shared_generator_network_stay_batched() -> None:
+    network = SharedRngNetwork()
+    config = BptConfig(device="cpu", weights=None, temperature=0.0, max_new_tokens=12)
+    bpt.BptGenerator(config, network=network).generate(PARTS, seeds=[3, 11, 4])
+    assert network.calls == [3]

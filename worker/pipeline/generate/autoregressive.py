@@ -523,6 +523,9 @@ class TokenNetwork(Protocol):
     """What a generator calls: :class:`CloudToTokens`, an upstream adapter, or a test stub.
 
     ``generate`` takes points (b,n,6) and ``seeds``, one per row, and returns (b,t) long.
+    A network whose rows share one random generator (it cannot give each row its own
+    stream) says so with a true ``shares_rng`` attribute; the generator then runs sampled
+    rows one by one when ``isolate_rows`` is on.
     """
 
     def generate(
@@ -790,7 +793,19 @@ class TokenMeshGenerator:
                     outcomes[i] = self._outcome(row, frame, len(batch[i]))
         return [o if o is not None else PartOutcome(None, "not generated") for o in outcomes]
 
-    def _call(self, inputs: list[np.ndarray], seeds: list[int]) -> np.ndarray:
+    def _call(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray]:
+        """Token rows for ``inputs``, one network call, or one per row where the network
+        shares one generator across its batch (``shares_rng``) and sampling is on: then
+        each row's tokens depend on its own seed only (config ``isolate_rows``)."""
+        shared = bool(getattr(self.network, "shares_rng", False))
+        if shared and self.config.isolate_rows and self.config.temperature > 0 and len(inputs) > 1:
+            return [
+                self._call_network([data], [seed])[0]
+                for data, seed in zip(inputs, seeds, strict=True)
+            ]
+        return self._call_network(inputs, seeds)
+
+    def _call_network(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray]:
         points = torch.from_numpy(np.stack(inputs)).to(self.device, self.dtype)
         tokens = self.network.generate(
             points,
@@ -805,7 +820,7 @@ class TokenMeshGenerator:
             raise RuntimeError(
                 f"network returned tokens of shape {rows.shape} for {len(inputs)} parts"
             )
-        return rows
+        return list(rows)
 
     def _run(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray | str]:
         """Token rows (or an error per row) for one network batch; ``seeds``: one per row."""

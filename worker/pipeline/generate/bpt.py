@@ -145,10 +145,16 @@ class UpstreamBpt:
 
     Seeds: upstream samples the whole batch from torch's global generator, so rows cannot
     have streams of their own. The global generator is seeded with the *first* row's seed
-    and the other seeds are ignored: with temperature > 0 a row's tokens depend on the rows
-    batched with it (and on its position). Temperature 0 runs upstream at 1e-4, as good as
-    greedy: a row's tokens then do not depend on its batch, barring near-ties.
+    and the other seeds are ignored: with temperature > 0 a row's tokens would depend on the
+    rows batched with it (and on its position), so the generator calls this adapter one row
+    at a time (``shares_rng``; config ``isolate_rows``, on by default). Temperature 0 runs
+    upstream at 1e-4, as good as greedy: rows are batched, and a row's tokens do not depend
+    on its batch, barring near-ties.
     """
+
+    #: one generator for the whole batch: the generator runs sampled rows one by one
+    #: (``isolate_rows``), each seeded with its own seed
+    shares_rng = True
 
     def __init__(self, net: torch.nn.Module) -> None:
         self.net: Any = net  # upstream code, untyped
