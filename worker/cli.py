@@ -62,7 +62,22 @@ def _prompt(args: argparse.Namespace, client: Any) -> tuple[Any, str]:
     return client.upload_prompt(args.prompt, sample_points=args.points), Path(args.prompt).stem
 
 
+@contextlib.contextmanager
+def _options_checked() -> Iterator[None]:
+    """Building a request from options: the schema's range errors are the user's
+    (InvalidRequest, exit 2); pydantic errors elsewhere stay internal."""
+    try:
+        yield
+    except ValidationError as exc:
+        raise InvalidRequest(_validation_message(exc)) from None
+
+
 def _request(args: argparse.Namespace, client: Any) -> Any:
+    with _options_checked():
+        return _generate_request(args, client)
+
+
+def _generate_request(args: argparse.Namespace, client: Any) -> Any:
     from schemas.requests import GenerateRequest
     from worker.client import parse_id
 
@@ -141,22 +156,42 @@ def _summary(st: JobStatus, out: Path | None) -> dict[str, Any]:
     }
 
 
+#: handled like Ctrl-C while an embedded job runs: ``kill``, and a closed terminal
+_STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 @contextlib.contextmanager
 def _interrupt_on_sigterm() -> Iterator[None]:
-    """SIGTERM (a terminal closed, ``kill``) is handled like Ctrl-C inside the block."""
+    """SIGTERM and SIGHUP raise KeyboardInterrupt inside the block, as Ctrl-C does."""
 
     def interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
+    previous: dict[int, Any] = {}
     try:
-        previous = signal.signal(signal.SIGTERM, interrupt)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
+        for sig in _STOP_SIGNALS:
+            previous[sig] = signal.signal(sig, interrupt)
+    except ValueError:  # not the main thread: signals stay as they are
+        pass
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            # None: a handler not set from Python, which cannot be put back; use the default
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+def _job_of(client: Any, request: Any) -> uuid.UUID | None:
+    """The job an interrupted ``submit`` of ``request`` created, if it got that far: the
+    newest job whose stored request is this one."""
+    from sqlalchemy import select
+
+    from storage.models import Job
+
+    stored = request.model_dump(mode="json")
+    with client.rt.db.session() as s:
+        rows = s.execute(select(Job.id, Job.request).order_by(Job.created_at.desc()).limit(5))
+        return next((job for job, req in rows if req == stored), None)
 
 
 def _stop_job(client: Any, job_id: uuid.UUID, noun: str) -> int:
@@ -192,11 +227,18 @@ def _run_here(
     out = Path(args.out) if args.out else None
     if out is not None:
         export_format(out)  # a bad --out is refused before the job runs, not after
-    job_id = client.submit(make_request(args, client))
+    request = make_request(args, client)
+    job_id = None
     with _interrupt_on_sigterm():
         try:
+            job_id = client.submit(request)
             st = _follow(client, job_id, show=not args.quiet)
         except KeyboardInterrupt:
+            if job_id is None:  # interrupted inside submit: a job may have been created
+                job_id = _job_of(client, request)
+            if job_id is None:
+                print("meshrag: interrupted before the job was created", file=sys.stderr)
+                return 130
             return _stop_job(client, job_id, noun)
     if st.state is not JobState.succeeded or st.result is None:
         msg = st.error.message if st.error else st.state.value
@@ -258,6 +300,11 @@ def _version_number(text: str) -> int:
 
 
 def _edit_request(args: argparse.Namespace, client: Any) -> Any:
+    with _options_checked():
+        return _build_edit_request(args, client)
+
+
+def _build_edit_request(args: argparse.Namespace, client: Any) -> Any:
     from schemas.requests import EditRequest, PartOps
     from worker.client import parse_id
 
@@ -1038,9 +1085,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ConfigError as exc:
         print(f"meshrag: configuration: {exc}", file=sys.stderr)
-        return 2
-    except ValidationError as exc:  # an option out of range, caught by the request's schema
-        print(f"meshrag: invalid_request: {_validation_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # waiting (status --wait …): a distributed job runs on
         print("meshrag: interrupted", file=sys.stderr)

@@ -53,6 +53,8 @@ def _number(env: dict[str, str], name: str, default: float, kind: type = float) 
         value = float(int(raw)) if kind is int else float(raw)
     except ValueError:
         raise ConfigError(f"{name} must be {what}, not {raw!r}") from None
+    except OverflowError:
+        raise ConfigError(f"{name} is too large: {raw[:20]}… ({len(raw)} digits)") from None
     if not math.isfinite(value):
         raise ConfigError(f"{name} must be a finite number, not {raw!r}")
     return value

@@ -195,11 +195,11 @@ def test_edit_removes_a_part_and_refuses_a_stale_base(tmp_path: Path, chair_ply:
     assert unknown.returncode == 2 and "part 'nope' is not in version 2" in unknown.stderr
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGHUP"])
 def test_interrupted_generate_stops_its_job(tmp_path: Path, chair_ply: Path, sig: str) -> None:
-    """Ctrl-C (or SIGTERM) during an embedded `generate`: the job is canceled and waited
-    for, so it is neither left running nor finished behind the user's back; exit 130, no
-    traceback."""
+    """Ctrl-C (or SIGTERM, or SIGHUP: the terminal closed) during an embedded `generate`: the
+    job is canceled and waited for, so it is neither left running nor finished behind the
+    user's back; exit 130, no traceback."""
     import re
     import signal
     import time

@@ -99,6 +99,7 @@ def test_edit_base_that_is_not_a_version_number(
         ({"MESHRAG_PART_LEASE_S": "inf"}, "MESHRAG_PART_LEASE_S must be a finite number"),
         ({"MESHRAG_MAX_PROMPT_MB": "0"}, "MESHRAG_MAX_PROMPT_MB must be > 0"),
         ({"MESHRAG_CROSS_JOB": "maybe"}, "MESHRAG_CROSS_JOB must be 0 or 1"),
+        ({"MESHRAG_MAX_POINTS": "9" * 400}, "MESHRAG_MAX_POINTS is too large"),
     ],
 )
 def test_bad_environment_names_the_variable(
@@ -177,6 +178,25 @@ def test_export_to_a_directory_is_refused_and_leaves_nothing(
     with pytest.raises(InvalidRequest, match="is a directory"):
         client.export(asset, target)
     assert list(tmp_path.glob("*.part")) == []
+
+
+def test_an_export_that_fails_while_writing_leaves_no_part_file(
+    home: Path, cloud: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client = Client(Settings.from_env())
+    assert main(["generate", str(cloud), "--quiet", "--out", str(tmp_path / "first.glb")]) == 0
+    from storage.models import Asset
+
+    with client.rt.db.session() as s:
+        asset = s.query(Asset).one().id
+
+    def disk_full(self: Path, target: Path) -> Path:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "replace", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        client.export(asset, tmp_path / "x.glb")
+    assert not (tmp_path / "x.glb").exists() and list(tmp_path.glob("*.part")) == []
 
 
 @pytest.mark.parametrize(

@@ -709,8 +709,9 @@ class SharedRngNetwork:
 
 @pytest.mark.parametrize("isolate", [True, False])
 def test_a_shared_generator_network_runs_sampled_rows_alone(isolate: bool) -> None:
-    """With ``isolate_rows`` (the default) a part's sampled tokens are the same alone and in
-    a batch, as the service's cross-job batching needs; without it, one call per batch."""
+    """With ``isolate_rows`` a part's sampled tokens are the same alone and in a batch
+    (whatever cross-job batching puts beside it); without it (the default), one call per
+    batch, as upstream runs."""
     network = SharedRngNetwork()
     config = BptConfig(
         device="cpu", weights=None, temperature=1.0, max_new_tokens=12, isolate_rows=isolate
@@ -724,7 +725,26 @@ def test_a_shared_generator_network_runs_sampled_rows_alone(isolate: bool) -> No
         assert network.calls == [1, 1, 1, 1] and in_batch == alone
     else:
         assert network.calls == [1, 3] and in_batch != alone
-    assert BptConfig().isolate_rows  # on unless turned off
+    assert not BptConfig().isolate_rows  # batched unless asked
+
+
+def test_an_isolated_row_that_fails_fails_alone_and_the_others_run_once() -> None:
+    network = SharedRngNetwork()
+    generate = network.generate
+
+    def second_row_breaks(points: torch.Tensor, **options: Any) -> torch.Tensor:
+        if options["seeds"] == [11]:
+            network.calls.append(-1)
+            raise RuntimeError("CUDA out of memory (simulated)")
+        return generate(points, **options)
+
+    network.generate = second_row_breaks  # type: ignore[method-assign]
+    config = BptConfig(
+        device="cpu", weights=None, temperature=1.0, max_new_tokens=12, isolate_rows=True
+    )
+    outcomes = bpt.BptGenerator(config, network=network).generate(PARTS, seeds=[3, 11, 4])
+    assert network.calls == [1, -1, 1]  # each row once
+    assert outcomes[1].error is not None and "out of memory" in outcomes[1].error
 
 
 def test_greedy_rows_of_a_shared_generator_network_stay_batched() -> None:

@@ -477,8 +477,9 @@ def test_ply_with_more_data_than_its_header_declares(fmt: str) -> None:
         InvalidPrompt, match=f"PLY holds {extra} more {unit} after the elements .*100 vertex"
     ):
         read_prompt(data, "ply")
-    # a newline after the last element is not data
-    assert len(read_prompt(_ply(points, fmt=fmt) + b"\n", "ply").points) == N
+    # a newline, zero padding or a DOS end-of-file mark after the last element is not data
+    for tail in (b"\n", b"\x00" * 64, b"\x1a"):
+        assert len(read_prompt(_ply(points, fmt=fmt) + tail, "ply").points) == N
 
 
 @pytest.mark.parametrize("fmt", ["obj", "glb", "stl", "off", "gltf", "ply"])

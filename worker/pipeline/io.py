@@ -378,7 +378,7 @@ def _read_ply_ascii(
         text = body.decode("ascii")
     except UnicodeDecodeError as exc:
         raise InvalidPrompt(f"ascii PLY body is not text: {exc}") from None
-    lines = [line for line in text.splitlines() if line.strip()]
+    lines = [line for line in text.splitlines() if line.strip(" \t\x00\x1a")]
     cursor = 0
     columns: dict[str, FloatArray] = {}
     polygons: Polygons = []
@@ -514,7 +514,7 @@ def _read_ply_binary(
             offset, polygons = _binary_polygons(data, offset, order, element)
         else:
             offset = _skip_binary_element(data, offset, order, element)
-    if data[offset:].strip():  # a final newline some writers add is no data
+    if data[offset:].strip(b" \t\r\n\x00\x1a"):  # a final newline, padding, DOS EOF
         raise _trailing(elements, f"{len(data) - offset} more bytes")
     return columns, polygons
 

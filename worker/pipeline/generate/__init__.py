@@ -64,8 +64,8 @@ class Generator(Protocol):
         ``seeds[i]`` is part i's own seed (``len(seeds) == len(batch)``, else ValueError),
         so a part's mesh does not depend on which other parts share its batch: the service
         batches parts of several jobs together. Upstream GPU adapters sample a whole batch
-        from torch's global generator: their sampled parts run one at a time to keep this
-        (``isolate_rows``; turned off, they are the exception).
+        from torch's global generator and are the exception when they sample (temperature >
+        0), unless config ``isolate_rows`` runs their parts one at a time.
         """
         ...
 
@@ -203,11 +203,12 @@ class AutoregressiveConfig(BaseModel):
     top_p: float = Field(default=0.95, gt=0.0, le=1.0)
     face_budget: int = Field(default=800, ge=1, le=100_000, description="faces per part")
     isolate_rows: bool = Field(
-        default=True,
+        default=False,
         description="with temperature > 0 and a network that samples the whole batch from "
-        "one generator (the upstream adapters), run each part alone, seeded with its own "
-        "seed, so its mesh does not depend on its batch; false: one call per batch (faster, "
-        "but a part's mesh then depends on what it was batched with)",
+        "one generator (the upstream adapters): true runs each part alone, seeded with its "
+        "own seed, so its mesh depends on its seed only (up to batch-size times more network "
+        "calls); false (default) makes one call per batch, and a part's mesh then depends on "
+        "the parts batched with it",
     )
 
 

@@ -793,19 +793,14 @@ class TokenMeshGenerator:
                     outcomes[i] = self._outcome(row, frame, len(batch[i]))
         return [o if o is not None else PartOutcome(None, "not generated") for o in outcomes]
 
-    def _call(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray]:
-        """Token rows for ``inputs``, one network call, or one per row where the network
-        shares one generator across its batch (``shares_rng``) and sampling is on: then
-        each row's tokens depend on its own seed only (config ``isolate_rows``)."""
+    def _isolated(self) -> bool:
+        """Whether rows run one by one: the network shares one generator across its batch
+        (``shares_rng``), sampling is on, and config ``isolate_rows`` asks for rows whose
+        tokens depend on their own seed only."""
         shared = bool(getattr(self.network, "shares_rng", False))
-        if shared and self.config.isolate_rows and self.config.temperature > 0 and len(inputs) > 1:
-            return [
-                self._call_network([data], [seed])[0]
-                for data, seed in zip(inputs, seeds, strict=True)
-            ]
-        return self._call_network(inputs, seeds)
+        return shared and self.config.isolate_rows and self.config.temperature > 0
 
-    def _call_network(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray]:
+    def _call(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray]:
         points = torch.from_numpy(np.stack(inputs)).to(self.device, self.dtype)
         tokens = self.network.generate(
             points,
@@ -824,6 +819,8 @@ class TokenMeshGenerator:
 
     def _run(self, inputs: list[np.ndarray], seeds: list[int]) -> list[np.ndarray | str]:
         """Token rows (or an error per row) for one network batch; ``seeds``: one per row."""
+        if len(inputs) > 1 and self._isolated():  # each row alone, failing alone
+            return [self._run([data], [s])[0] for data, s in zip(inputs, seeds, strict=True)]
         try:
             return list(self._call(inputs, seeds))
         # A batch the network cannot run (out of memory, a bad row) is retried part by part,

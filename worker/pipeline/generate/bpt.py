@@ -145,15 +145,15 @@ class UpstreamBpt:
 
     Seeds: upstream samples the whole batch from torch's global generator, so rows cannot
     have streams of their own. The global generator is seeded with the *first* row's seed
-    and the other seeds are ignored: with temperature > 0 a row's tokens would depend on the
-    rows batched with it (and on its position), so the generator calls this adapter one row
-    at a time (``shares_rng``; config ``isolate_rows``, on by default). Temperature 0 runs
-    upstream at 1e-4, as good as greedy: rows are batched, and a row's tokens do not depend
-    on its batch, barring near-ties.
+    and the other seeds are ignored: with temperature > 0 (BPT's default 0.5) a row's tokens
+    depend on the rows batched with it (and on its position), unless config ``isolate_rows``
+    has the generator call this adapter one row at a time (``shares_rng``). Temperature 0
+    runs upstream at 1e-4, as good as greedy: a row's tokens then do not depend on its
+    batch, barring near-ties.
     """
 
-    #: one generator for the whole batch: the generator runs sampled rows one by one
-    #: (``isolate_rows``), each seeded with its own seed
+    #: one generator for the whole batch: with ``isolate_rows`` the generator runs sampled
+    #: rows one by one, each seeded with its own seed
     shares_rng = True
 
     def __init__(self, net: torch.nn.Module) -> None:

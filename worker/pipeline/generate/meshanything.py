@@ -115,14 +115,14 @@ class UpstreamMeshAnything:
 
     Seeds: transformers samples the whole batch from torch's global generator, so rows
     cannot have streams of their own. The global generator is seeded with the *first* row's
-    seed and the other seeds are ignored: with temperature > 0 a row's tokens would depend on
-    the rows batched with it (and on its position), so the generator calls this adapter one
-    row at a time (``shares_rng``; config ``isolate_rows``, on by default); with temperature
-    0 (greedy, this model's default) rows are batched and do not depend on each other.
+    seed and the other seeds are ignored: with temperature > 0 a row's tokens depend on the
+    rows batched with it (and on its position), unless config ``isolate_rows`` has the
+    generator call this adapter one row at a time (``shares_rng``); with temperature 0
+    (greedy, this model's default) they do not.
     """
 
-    #: one generator for the whole batch: the generator runs sampled rows one by one
-    #: (``isolate_rows``), each seeded with its own seed
+    #: one generator for the whole batch: with ``isolate_rows`` the generator runs sampled
+    #: rows one by one, each seeded with its own seed
     shares_rng = True
 
     def __init__(self, net: torch.nn.Module) -> None:
