@@ -222,3 +222,16 @@ def test_eval_of_a_missing_folder_or_a_bad_sweep_exits_2(
 
     (tmp_path / "box.obj").write_text(trimesh.creation.box().export(file_type="obj"))
     _fails(capsys, ["eval", str(tmp_path), "--sweep", "1,x"], "--sweep '1,x'")
+
+
+def test_the_job_an_interrupted_submit_created_is_found(home: Path, cloud: Path) -> None:
+    """Ctrl-C inside submit, after the job row was inserted: the CLI finds it to cancel."""
+    from worker.cli import _job_of
+
+    client = Client(Settings.from_env())
+    prompt = client.upload_prompt(cloud)
+    request = GenerateRequest(prompt=prompt, seed=7)
+    assert _job_of(client, request) is None
+    job, _ = client._insert_job(request)
+    client._insert_job(GenerateRequest(prompt=prompt, seed=8))  # a later, other job
+    assert _job_of(client, request) == job
