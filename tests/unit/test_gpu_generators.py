@@ -690,17 +690,8 @@ class SharedRngNetwork:
         self.calls: list[int] = []  # rows per call
         self.rows: list[list[int]] = []
 
-    def generate(
-        self,
-        points: torch.Tensor,
-        *,
-        max_new_tokens: int,
-        temperature: float,
-        top_k: int,
-        top_p: float,
-        seeds: Sequence[int],
-    ) -> torch.Tensor:
-        torch.manual_seed(seeds[0])
+    def generate(self, points: torch.Tensor, **options: Any) -> torch.Tensor:
+        torch.manual_seed(options["seeds"][0])
         tokens = torch.randint(0, bpt.EOS, (points.shape[0], 12))
         self.calls.append(points.shape[0])
         self.rows += tokens.tolist()
