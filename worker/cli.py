@@ -161,7 +161,7 @@ _STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasat
 
 
 @contextlib.contextmanager
-def _interrupt_on_sigterm() -> Iterator[None]:
+def _stop_signals_interrupt() -> Iterator[None]:
     """SIGTERM and SIGHUP raise KeyboardInterrupt inside the block, as Ctrl-C does."""
 
     def interrupt(signum: int, frame: Any) -> None:
@@ -183,15 +183,19 @@ def _interrupt_on_sigterm() -> Iterator[None]:
 
 def _job_of(client: Any, request: Any) -> uuid.UUID | None:
     """The job an interrupted ``submit`` of ``request`` created, if it got that far: the
-    newest job whose stored request is this one."""
+    newest job with this request's hash (the one submit stores)."""
     from sqlalchemy import select
 
     from storage.models import Job
+    from worker.client import _request_hash
 
-    stored = request.model_dump(mode="json")
     with client.rt.db.session() as s:
-        rows = s.execute(select(Job.id, Job.request).order_by(Job.created_at.desc()).limit(5))
-        return next((job for job, req in rows if req == stored), None)
+        return s.scalar(
+            select(Job.id)
+            .where(Job.request_hash == _request_hash(request))
+            .order_by(Job.created_at.desc())
+            .limit(1)
+        )
 
 
 def _stop_job(client: Any, job_id: uuid.UUID, noun: str) -> int:
@@ -200,7 +204,7 @@ def _stop_job(client: Any, job_id: uuid.UUID, noun: str) -> int:
     user's back. A second interrupt exits at once; ``meshrag reap`` then fails the job."""
     print(f"meshrag: interrupted: stopping {noun} {job_id} …", file=sys.stderr)
     try:
-        with _interrupt_on_sigterm():
+        with _stop_signals_interrupt():
             client.cancel(job_id)
             st = client.wait(job_id, timeout=3600)
     except KeyboardInterrupt:
@@ -229,7 +233,7 @@ def _run_here(
         export_format(out)  # a bad --out is refused before the job runs, not after
     request = make_request(args, client)
     job_id = None
-    with _interrupt_on_sigterm():
+    with _stop_signals_interrupt():
         try:
             job_id = client.submit(request)
             st = _follow(client, job_id, show=not args.quiet)
@@ -580,8 +584,6 @@ def cmd_worker(args: argparse.Namespace) -> int:
 def default_hostname(queues: list[str]) -> str:
     """A worker's node name when ``--hostname`` is not given: its queues and process id
     at this host (``front-4242@%h``; Celery fills in ``%h``)."""
-    import os
-
     return f"{'+'.join(queues)}-{os.getpid()}@%h"
 
 
@@ -624,7 +626,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not paths:
         print(f"meshrag: no meshes in {folder}", file=sys.stderr)
         return 2
-    _sweep_sizes(args.sweep)  # a bad --sweep is refused before the evaluation, not after
+    sizes = _sweep_sizes(args.sweep)  # a bad --sweep is refused before the evaluation
     from worker.pipeline.generate import GENERATORS
     from worker.pipeline.segment import SEGMENTERS
 
@@ -668,7 +670,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
             )
         except (ValueError, MeshragError) as exc:
             print(f"meshrag: skipped {path.name}: {exc}", file=sys.stderr)
-    sizes = _sweep_sizes(args.sweep)
     swept = paths[: args.sweep_objects] if args.sweep_objects > 0 else paths
     if sizes:
         report.sweep = batch_sweep(

@@ -29,7 +29,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-#: a prompt needs this many points (``worker.pipeline.io.CloudLimits.min_points``)
+#: a prompt needs this many points (the default of ``worker.pipeline.io.CloudLimits``)
 MIN_PROMPT_POINTS = 64
 
 

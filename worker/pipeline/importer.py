@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.pipeline.io import MAX_ABS_COORDINATE
+from worker.pipeline.io import MAX_ABS_COORDINATE, beyond_bound
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -208,8 +208,5 @@ def _checked(mesh: MeshData) -> MeshData:
         raise ValueError("the mesh has NaN/inf vertex coordinates")
     largest = float(np.max(np.abs(mesh.vertices)))
     if largest > MAX_ABS_COORDINATE:
-        raise ValueError(
-            f"the mesh has coordinates beyond ±{MAX_ABS_COORDINATE:.0e} (largest {largest:.3g}); "
-            "meshes are stored as 32-bit floats: recenter or rescale it"
-        )
+        raise ValueError(f"the mesh has {beyond_bound(mesh.vertices, largest)}")
     return mesh

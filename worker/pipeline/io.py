@@ -27,6 +27,7 @@ import numpy as np
 
 from schemas.errors import InvalidPrompt
 from schemas.prompts import PROMPT_FORMATS
+from worker.config import MIN_PROMPT_POINTS
 from worker.pipeline.types import FloatArray, IntArray, PointCloud
 
 if TYPE_CHECKING:
@@ -53,7 +54,7 @@ MIN_RELATIVE_EXTENT = 1e-12
 class CloudLimits:
     """Bounds a prompt must respect: point count and raw size in bytes."""
 
-    min_points: int = 64
+    min_points: int = MIN_PROMPT_POINTS
     max_points: int = 2_000_000
     max_bytes: int = 512 * 2**20
 
@@ -124,6 +125,16 @@ def read_prompt(
     return validate_cloud(cloud, limits)
 
 
+def beyond_bound(values: FloatArray, largest: float) -> str:
+    """What is wrong with ``values`` whose largest |coordinate| ``largest`` is beyond
+    ``MAX_ABS_COORDINATE``: ``"N coordinates beyond ±1e+12 (largest …); …"``."""
+    count = int(np.count_nonzero(np.abs(values) > MAX_ABS_COORDINATE))
+    return (
+        f"{count} coordinates beyond ±{MAX_ABS_COORDINATE:.0e} (largest {largest:.3g}); "
+        "meshes are stored as 32-bit floats: recenter or rescale it"
+    )
+
+
 def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     """Check ``cloud`` against ``limits`` and return a clean copy.
 
@@ -138,13 +149,9 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     bad = int(np.count_nonzero(~np.isfinite(points)))
     if bad:
         raise InvalidPrompt(f"prompt has {bad} NaN/inf coordinates")
-    too_far = int(np.count_nonzero(np.abs(points) > MAX_ABS_COORDINATE))
-    if too_far:
-        raise InvalidPrompt(
-            f"prompt has {too_far} coordinates beyond ±{MAX_ABS_COORDINATE:.0e} (largest "
-            f"{float(np.max(np.abs(points))):.3g}); meshes are stored as 32-bit floats: "
-            "recenter or rescale the cloud"
-        )
+    largest = float(np.max(np.abs(points))) if points.size else 0.0
+    if largest > MAX_ABS_COORDINATE:
+        raise InvalidPrompt(f"prompt has {beyond_bound(points, largest)}")
     if n < max(limits.min_points, 1):
         raise InvalidPrompt(
             f"prompt has {n} points; at least {max(limits.min_points, 1)} are needed"
@@ -153,7 +160,7 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
         raise InvalidPrompt(f"prompt has {n} points; at most {limits.max_points} are accepted")
 
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    scale = max(1.0, float(np.max(np.abs(points))))
+    scale = max(1.0, largest)
     if extent == 0.0:
         raise InvalidPrompt(f"degenerate prompt: all {n} points coincide (zero-size bounding box)")
     if extent <= MIN_RELATIVE_EXTENT * scale:
