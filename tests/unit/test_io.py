@@ -508,6 +508,12 @@ def test_xyz_wrong_width_and_non_numeric() -> None:
     rows[41] = "1 two 3"
     with pytest.raises(InvalidPrompt, match="xyz line 42: 'two' is not a number"):
         read_prompt("\n".join(rows).encode(), "xyz")
+    for token in ("1_0", "\u0661"):  # float() takes a digit separator and Arabic-Indic digits
+        rows[41] = f"1 {token} 3"
+        with pytest.raises(InvalidPrompt, match=f"xyz line 42: '{token}' is not a number"):
+            read_prompt("\n".join(rows).encode(), "xyz")
+    rows[41] = "1\u00a02\u00a03"  # non-ASCII blanks still separate values
+    assert read_prompt("\n".join(rows).encode(), "xyz").points.shape == (100, 3)
     with pytest.raises(InvalidPrompt, match="xyz prompt has no data rows"):
         read_prompt(b"# nothing here\n\n", "xyz")
     with pytest.raises(InvalidPrompt, match="not UTF-8 text"):
@@ -657,3 +663,13 @@ def test_degenerate_mesh() -> None:
     obj = b"v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n"
     with pytest.raises(InvalidPrompt, match="degenerate obj mesh: its surface area is zero"):
         read_prompt(obj, "obj")
+
+
+def test_ascii_ply_digit_separator_is_not_a_number() -> None:
+    points, _ = _cloud()
+    body = _ply(points).decode()
+    head, _, rest = body.partition("end_header\n")
+    first, _, others = rest.partition("\n")
+    bad = head + "end_header\n" + " ".join(["1_0", *first.split()[1:]]) + "\n" + others
+    with pytest.raises(InvalidPrompt, match="ascii PLY body: '1_0' is not a number"):
+        read_prompt(bad.encode(), "ply")

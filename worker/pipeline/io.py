@@ -386,6 +386,9 @@ def _read_ply_ascii(
     except UnicodeDecodeError as exc:
         raise InvalidPrompt(f"ascii PLY body is not text: {exc}") from None
     lines = [line for line in text.splitlines() if line.strip(" \t\x00\x1a")]
+    if "_" in text:  # float() reads "1_0" as 10: PLY numbers have no digit separators
+        token = next(t for t in text.split() if "_" in t)
+        raise InvalidPrompt(f"ascii PLY body: {token!r} is not a number")
     cursor = 0
     columns: dict[str, FloatArray] = {}
     polygons: Polygons = []
@@ -621,6 +624,10 @@ def _read_xyz(data: bytes, fmt: str, limits: CloudLimits) -> PointCloud:
         if not line or line.startswith("#"):
             continue
         row = _SEPARATORS.split(line.strip(","))
+        if not line.isascii() or "_" in line:  # float() reads "1_0" and "١" as numbers
+            bad = [t for t in row if not t.isascii() or "_" in t]
+            if bad:
+                raise InvalidPrompt(f"{fmt} line {number}: {bad[0]!r} is not a number")
         if width == 0:
             if len(row) not in (3, 6):
                 raise InvalidPrompt(
