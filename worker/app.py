@@ -6,6 +6,7 @@ Importing this module does not import the pipeline; tasks live in ``worker.tasks
 from __future__ import annotations
 
 import os
+import uuid
 
 from celery import Celery
 from kombu import Queue
@@ -38,6 +39,13 @@ TASK_PLAN = "meshrag.plan"
 TASK_GENERATE = "meshrag.generate_parts"
 TASK_FINALIZE = "meshrag.finalize"
 TASK_ON_ERROR = "meshrag.on_chord_error"
+
+
+def task_id(job_id: object, step: str) -> str:
+    """A Celery task id that starts with the job's id (``<job>.<step>.<random>``), so the
+    worker's own lines ("Task meshrag.plan[...] received", "... succeeded in 0.4s") and
+    Flower can be searched by job; the random tail keeps a requeued job's tasks apart."""
+    return f"{job_id}.{step}.{uuid.uuid4().hex[:12]}"
 
 
 def make_app(settings: Settings | None = None) -> Celery:

@@ -360,7 +360,7 @@ class Client:
 
             EmbeddedExecutor(self.rt).submit(job_id)
             return
-        from worker.app import TASK_FINALIZE, TASK_PLAN, make_app
+        from worker.app import TASK_FINALIZE, TASK_PLAN, make_app, task_id
 
         if self._celery is None:
             self._celery = make_app(self.settings)
@@ -369,7 +369,12 @@ class Client:
         # a round trip (and a long retry loop when Redis is down)
         name, queue = (TASK_FINALIZE, "finalize") if task == "finalize" else (TASK_PLAN, "front")
         self._celery.send_task(
-            name, args=[str(job_id)], queue=queue, priority=priority, ignore_result=True
+            name,
+            args=[str(job_id)],
+            queue=queue,
+            priority=priority,
+            ignore_result=True,
+            task_id=task_id(job_id, "finalize" if task == "finalize" else "plan"),
         )
 
     def cancel(self, job_id: uuid.UUID | str) -> JobStatus:

@@ -17,7 +17,7 @@ from celery.signals import after_setup_logger, worker_process_init
 
 from schemas.errors import ErrorCode, ErrorInfo, MeshragError
 from worker import service
-from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, app
+from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, app, task_id
 from worker.service import Runtime
 
 log = logging.getLogger("meshrag.tasks")
@@ -203,11 +203,15 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
         return {"job": job_id, "status": "skipped"}
     priority = self.request.delivery_info.get("priority") if self.request.delivery_info else None
     options = {"priority": priority} if priority is not None else {}
-    body = finalize.si(job_id).set(**options).on_error(on_chord_error.s(job_id))
+    body = finalize.si(job_id).set(task_id=task_id(job_id, "finalize"), **options)
+    body = body.on_error(on_chord_error.s(job_id))
     if not batches:  # an edit that generates nothing (it only removes parts): finalize alone
         body.apply_async()
         return {"job": job_id, "status": "planned", "batches": 0}
-    header = [generate_parts.si(job_id, b).set(**options) for b in batches]
+    header = [
+        generate_parts.si(job_id, b).set(task_id=task_id(job_id, f"generate{b}"), **options)
+        for b in batches
+    ]
     chord(header)(body)
     return {"job": job_id, "status": "planned", "batches": len(batches)}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import threading
 import uuid
 from pathlib import Path
@@ -28,13 +29,18 @@ def dclient(cluster: Cluster) -> Client:
     return Client(Settings.from_env(cluster.env))
 
 
-def test_distributed_job_matches_embedded(dclient: Client, chair_ply: Path, tmp_path: Path) -> None:
+def test_distributed_job_matches_embedded(
+    dclient: Client, cluster: Cluster, chair_ply: Path, tmp_path: Path
+) -> None:
     prompt = dclient.upload_prompt(chair_ply)
     job = dclient.submit(GenerateRequest(prompt=prompt, asset_name="chair", seed=3))
     first = dclient.status(job)
     assert first.state in (JobState.queued, JobState.running)
     st = dclient.wait(job, timeout=180)
     assert st.state is JobState.succeeded, st.error
+    # Celery's own lines carry the job id in their task ids: a job's log can be grepped
+    for name, step in (("front", "plan"), ("gpu", "generate0"), ("finalize", "finalize")):
+        assert re.search(rf"\[{job}\.{step}\.[0-9a-f]{{12}}\] received", cluster.log(name)), name
     assert st.result is not None and st.result.version == 1 and st.result.parts > 1
     scene = trimesh.load(io.BytesIO(dclient.rt.blobs.get(st.result.mesh)), file_type="glb")
     assert len(scene.graph.nodes_geometry) == st.result.parts
