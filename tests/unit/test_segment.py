@@ -113,6 +113,11 @@ def test_registry_builds_with_config() -> None:
         spec.build({"max_parts": 0})
     with pytest.raises(InvalidRequest):
         spec.build({"no_such_field": 1})
+    # read as JSON, strictly: lax validation took true as 1 and "3" as 3
+    for wrong in (True, "3", 3.5):
+        with pytest.raises(InvalidRequest, match="max_parts: Input should be a valid integer"):
+            spec.parse_config({"max_parts": wrong})
+    assert spec.parse_config({"max_parts": 3}) == ConvexConfig(max_parts=3)
 
 
 def test_max_parts_is_respected(chair_cloud: PointCloud) -> None:

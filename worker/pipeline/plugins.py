@@ -11,6 +11,7 @@ each entry point naming a ``PluginSpec``.
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import threading
 from collections.abc import Iterator
@@ -73,10 +74,20 @@ class PluginSpec(Generic[PluginT]):
     summary: str = ""
 
     def parse_config(self, raw: dict[str, Any] | BaseModel | None) -> BaseModel:
+        """The plugin's config model from ``raw``, or InvalidRequest naming each problem.
+
+        A config travels as JSON in the request, so it is read as JSON, strictly: ``true``
+        is not the number 1 and ``"8"`` is not 8 (lax validation would take both). A config
+        that is not JSON (a Python caller's Path, say) is validated as given.
+        """
         if isinstance(raw, self.config):
             return raw
         try:
-            return self.config.model_validate(raw or {})
+            try:
+                text = json.dumps(raw or {}, allow_nan=False)
+            except (TypeError, ValueError):
+                return self.config.model_validate(raw or {})
+            return self.config.model_validate_json(text, strict=True)
         except ValidationError as exc:
             problems = "; ".join(
                 f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}"
