@@ -1,5 +1,6 @@
 # meshrag in distributed mode on one host: broker, database, object store, one worker per queue.
 # `docker compose up --scale worker-front=2` adds front workers; add one gpu service per device.
+# Each worker names its node QUEUE@<container hostname>, the name its health check pings.
 x-meshrag-env: &meshrag-env
   MESHRAG_BROKER_URL: redis://redis:6379/0
   MESHRAG_RESULT_BACKEND: redis://redis:6379/1
@@ -64,15 +65,17 @@ services:
 
   worker-front:
     <<: *meshrag-worker
-    command: ["meshrag", "worker", "--queues", "front", "--concurrency", "2", "--events"]
+    command: ["meshrag", "worker", "--queues", "front", "--concurrency", "2", "--events",
+              "--hostname", "front@%h"]
     healthcheck:
-      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d celery@$$HOSTNAME || exit 1"]
+      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d front@$$HOSTNAME || exit 1"]
       interval: 30s
 
   worker-gpu:
     <<: *meshrag-worker
     # one process per GPU; CUDA is initialised only in the worker child
-    command: ["meshrag", "worker", "--queues", "gpu", "--concurrency", "1", "--events"]
+    command: ["meshrag", "worker", "--queues", "gpu", "--concurrency", "1", "--events",
+              "--hostname", "gpu@%h"]
     environment:
       <<: *meshrag-env
       CUDA_VISIBLE_DEVICES: "0"
@@ -87,14 +90,15 @@ services:
               device_ids: ["0"]
               capabilities: [gpu]
     healthcheck:
-      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d celery@$$HOSTNAME || exit 1"]
+      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d gpu@$$HOSTNAME || exit 1"]
       interval: 30s
 
   worker-finalize:
     <<: *meshrag-worker
-    command: ["meshrag", "worker", "--queues", "finalize", "--concurrency", "2", "--events"]
+    command: ["meshrag", "worker", "--queues", "finalize", "--concurrency", "2", "--events",
+              "--hostname", "finalize@%h"]
     healthcheck:
-      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d celery@$$HOSTNAME || exit 1"]
+      test: ["CMD-SHELL", "celery -A worker.tasks inspect ping -d finalize@$$HOSTNAME || exit 1"]
       interval: 30s
 
   flower:
