@@ -13,6 +13,7 @@ from schemas.errors import (
     InvalidRequest,
     MeshragError,
     NotFound,
+    Unavailable,
     UnknownPlugin,
 )
 from schemas.jobs import JobEvent, JobResult, JobState, JobStatus, Stage
@@ -53,6 +54,7 @@ __all__ = [
     "Prompt",
     "Stage",
     "TextPrompt",
+    "Unavailable",
     "UnknownPlugin",
     "VersionDiff",
     "VersionInfo",

@@ -14,6 +14,7 @@ class ErrorCode(StrEnum):
     not_found = "not_found"
     conflict = "conflict"
     generation_failed = "generation_failed"
+    unavailable = "unavailable"
     internal = "internal"
 
 
@@ -59,3 +60,15 @@ class Conflict(MeshragError):
 
 class GenerationFailed(MeshragError):
     code = ErrorCode.generation_failed
+
+
+class Unavailable(MeshragError):
+    """A service the call needs (the broker) could not be reached. Nothing was lost: the
+    same request with the same idempotency key, submitted again later, dispatches the
+    same job (``job_id``); without a key it makes a new one."""
+
+    code = ErrorCode.unavailable
+
+    def __init__(self, message: str, *, job_id: object = None) -> None:
+        super().__init__(message)
+        self.job_id = job_id

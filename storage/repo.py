@@ -16,7 +16,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased
 
 from schemas.blobs import BlobRef
-from schemas.errors import Conflict, ErrorInfo, InvalidRequest, NotFound
+from schemas.errors import Conflict, ErrorCode, ErrorInfo, InvalidRequest, NotFound
 from schemas.jobs import JobState
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
@@ -217,7 +217,7 @@ def head_moved_message(
         return f"version {v.number}" if v is not None else str(version_id)
 
     return (
-        f"conflict: the edit's base {number(expected)} is no longer the head of asset "
+        f"the edit's base {number(expected)} is no longer the head of asset "
         f"{asset_id} (the head is {number(head)}); edit the new head or ask for a branch"
     )
 
@@ -493,6 +493,30 @@ def touch_job(session: Session, job_id: uuid.UUID, *, count_attempt: bool = Fals
     counts its own)."""
     extra = {"attempts": JOBS.c.attempts + 1} if count_attempt else {}
     _update_job(session, job_id, updated_at=utcnow(), **extra)
+
+
+def revive_undispatched(session: Session, job_id: uuid.UUID) -> bool:
+    """Queue again a job that failed only because it could not be enqueued (the broker
+    was down at submit: code ``unavailable``, never started). Whether it was revived; of
+    several concurrent revivals, one wins."""
+    job = get_job(session, job_id, lock=True)
+    error = job.error or {}
+    if job.status != JobState.failed.value or error.get("code") != ErrorCode.unavailable.value:
+        return False
+    if job.started_at is not None:
+        return False
+    now = utcnow()
+    return bool(
+        _update_job(
+            session,
+            job_id,
+            JOBS.c.status == JobState.failed.value,
+            status=JobState.queued.value,
+            error=None,
+            finished_at=None,
+            updated_at=now,
+        )
+    )
 
 
 def fail_job(session: Session, job_id: uuid.UUID, error: ErrorInfo) -> bool:

@@ -16,12 +16,14 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from schemas.errors import InvalidRequest, MeshragError
+from schemas.errors import InvalidRequest, MeshragError, Unavailable
 from schemas.jobs import JobState, JobStatus, Stage
 from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
 from worker.config import ConfigError, Settings
 
 STAGES = [s.value for s in Stage]
+#: exit code of a command that met an unreachable service (sysexits' EX_TEMPFAIL): retry it
+EXIT_TEMPFAIL = 75
 
 
 def _client(settings: Settings) -> Any:
@@ -1081,9 +1083,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except Unavailable as exc:  # temporary: the same command may work later
+        print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
+        return EXIT_TEMPFAIL
     except MeshragError as exc:
         print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail
+        return 128 + signal.SIGPIPE
     except ConfigError as exc:
         print(f"meshrag: configuration: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,14 @@ from typing import Any
 from sqlalchemy.exc import IntegrityError
 
 from schemas.blobs import BlobRef
-from schemas.errors import ErrorCode, ErrorInfo, InvalidPrompt, InvalidRequest, NotFound
+from schemas.errors import (
+    ErrorCode,
+    ErrorInfo,
+    InvalidPrompt,
+    InvalidRequest,
+    NotFound,
+    Unavailable,
+)
 from schemas.jobs import JobResult, JobState, JobStatus
 from schemas.prompts import (
     VIEW_LABELS,
@@ -281,7 +288,13 @@ class Client:
 
         An :class:`EditRequest` is checked (the asset, its base version, the guidance, the
         parts it names) and its base resolved to a version now: "head" means the head at
-        submit. The same idempotency key returns the same job without dispatching it again.
+        submit. The same idempotency key returns the same job without dispatching it again,
+        unless that job could not be enqueued (then it is dispatched now).
+
+        Raises InvalidRequest, InvalidPrompt, UnknownPlugin or NotFound for a request that
+        cannot run (nothing is created), and :class:`~schemas.errors.Unavailable` when the
+        broker cannot be reached (the job is kept, failed with code ``unavailable``, until
+        the same request and key are submitted again).
         """
         base_id: uuid.UUID | None = None
         if isinstance(request, EditRequest):
@@ -298,21 +311,20 @@ class Client:
                 raise
             # a concurrent submit with the same key won the insert: that job is this one
             job_id, created = self._insert_job(request, base_id)
+        if not created:  # a retry of a submit that could not enqueue its job sends it now
+            with self.rt.db.session() as s:
+                created = repo.revive_undispatched(s, job_id)
         if created:
             try:
                 self._dispatch(job_id, request.priority)
             except Exception as exc:
                 # the row committed but no worker will hear of it: say so, do not leave it
-                # queued forever
-                fail(
-                    self.rt,
-                    job_id,
-                    ErrorInfo(
-                        code=ErrorCode.internal,
-                        message=f"could not enqueue the job: {type(exc).__name__}: {exc}",
-                    ),
-                )
-                raise
+                # queued forever; the same request and key submitted again revive it
+                message = f"could not enqueue job {job_id}: {type(exc).__name__}: {exc}"
+                fail(self.rt, job_id, ErrorInfo(code=ErrorCode.unavailable, message=message))
+                if request.idempotency_key is not None:
+                    message += "; submit it again with the same idempotency key to retry"
+                raise Unavailable(message, job_id=job_id) from exc
         return job_id
 
     def _insert_job(
@@ -336,12 +348,15 @@ class Client:
         with self.rt.db.session() as s:
             asset_id = request.asset_id
             existing = None
+            new_asset = None
             if request.idempotency_key is not None:
                 existing = repo.find_job_by_key(s, request.idempotency_key)
             if asset_id is None:
-                asset_id = (
-                    existing.asset_id if existing else repo.create_asset(s, request.asset_name).id
-                )
+                if existing is not None:
+                    asset_id = existing.asset_id
+                else:
+                    new_asset = repo.create_asset(s, request.asset_name)
+                    asset_id = new_asset.id
             job, created = repo.create_job(
                 s,
                 request=request.model_dump(mode="json"),
@@ -350,6 +365,10 @@ class Client:
                 idempotency_key=request.idempotency_key,
                 priority=request.priority,
             )
+            if not created and new_asset is not None:
+                # a concurrent submit with this key committed its job (and its asset) after
+                # the lookup above: the asset made here would be left with no job
+                s.delete(new_asset)
             return job.id, created
 
     def _dispatch(self, job_id: uuid.UUID, priority: int, task: str = "plan") -> None:

@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from schemas import GenerateRequest, JobState, PointCloudPrompt
+from schemas import GenerateRequest, JobState, PointCloudPrompt, Unavailable
 from storage import repo
 from storage.models import Part
 from tests.integration.conftest import REDIS, worker_env
@@ -240,17 +240,22 @@ def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
             if n == 3:  # the restart, with jobs queued and in flight
                 server.kill()
                 server.wait()
+                outage: list[GenerateRequest] = []
                 for m in range(2):  # submits while the broker is down fail with a message
                     key = f"during-outage-{m}"
                     request = GenerateRequest(prompt=prompt, seed=100 + m, idempotency_key=key)
-                    with pytest.raises(Exception, match=r"(?i)connect|redis|refused"):
+                    with pytest.raises(Unavailable, match=r"(?i)could not enqueue.*connect"):
                         client.submit(request)
                     with client.rt.db.session() as s:
                         failed = repo.find_job_by_key(s, key)
                         assert failed is not None
                         jobs.append(failed.id)
+                    assert client.status(failed.id).state is JobState.failed
+                    outage.append(request)
                 time.sleep(1.0)
                 server = _redis_server(port, tmp_path)
+                # the web backend retries the refused submits, same keys: the same jobs run
+                assert [client.submit(r) for r in outage] == jobs[-2:]
             jobs.append(client.submit(GenerateRequest(prompt=prompt, seed=n)))
             time.sleep(0.3)
         deadline = time.monotonic() + 240
@@ -267,11 +272,8 @@ def test_a_redis_restart_mid_stream_leaves_no_job_running_forever(
                 assert [v.job_id for v in client.history(st.result.asset_id)] == [st.job_id]
             else:
                 assert st.state is JobState.failed and st.error and st.error.message
-        outage = [st for st in states[3:5]]
-        assert all(
-            "could not enqueue the job" in (st.error.message if st.error else "") for st in outage
-        )
-        assert sum(st.state is JobState.succeeded for st in states) >= 6
+        assert [st.state for st in states[3:5]] == [JobState.succeeded] * 2  # retried
+        assert sum(st.state is JobState.succeeded for st in states) >= 8
         print(f"reaper: {reaped}")
     finally:
         cluster.stop_all()

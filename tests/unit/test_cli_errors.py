@@ -235,3 +235,32 @@ def test_the_job_an_interrupted_submit_created_is_found(home: Path, cloud: Path)
     job, _ = client._insert_job(request)
     client._insert_job(GenerateRequest(prompt=prompt, seed=8))  # a later, other job
     assert _job_of(client, request) == job
+
+
+def test_a_closed_pipe_stops_the_command_quietly(home: Path) -> None:
+    """`meshrag schema | head -c 1` and the like: the reader is gone before the output is
+    written; the command ends as if killed by SIGPIPE, with no traceback."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "worker.cli", "schema"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 128 + signal.SIGPIPE
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+def test_an_unreachable_broker_exits_75_naming_the_retry(
+    home: Path, cloud: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MESHRAG_BROKER_URL", "redis://127.0.0.1:9/0")  # discard port: closed
+    assert main(["submit", str(cloud), "--idempotency-key", "web-42"]) == 75
+    err = capsys.readouterr().err
+    assert err.startswith("meshrag: unavailable: could not enqueue job "), err
+    assert "again with the same idempotency key" in err and "Traceback" not in err

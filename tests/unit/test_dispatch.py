@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
 import pytest
 
-from schemas import GenerateRequest, JobState
+from schemas import ErrorCode, GenerateRequest, InvalidPrompt, JobState, Unavailable
+from worker import service
 from worker.client import Client
 from worker.config import Settings
 
@@ -17,16 +19,73 @@ def test_unreachable_broker_fails_the_job_with_the_reason(
     monkeypatch.setenv("MESHRAG_BROKER_URL", "redis://127.0.0.1:9/0")  # discard port: closed
     client = Client(Settings.from_env())
     client_prompt = client.upload_prompt(chair_ply)
-    with pytest.raises(Exception, match=r"(?i)connect|refused"):
+    with pytest.raises(Unavailable, match=r"(?i)could not enqueue job .*connect") as refused:
         client.submit(GenerateRequest(prompt=client_prompt, segmenter="whole"))
+    assert "idempotency key" not in refused.value.message  # none given: nothing to retry by
     from storage.models import Job
 
     with client.rt.db.session() as s:
         (job,) = s.query(Job).all()
         job_id = job.id
+    assert refused.value.job_id == job_id
     st = client.status(job_id)
     assert st.state is JobState.failed
-    assert st.error is not None and "could not enqueue the job" in st.error.message
+    assert st.error is not None and st.error.code is ErrorCode.unavailable
+    assert f"could not enqueue job {job_id}" in st.error.message
+
+
+def test_a_retry_with_the_same_key_dispatches_the_job_that_could_not_be_enqueued(
+    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MESHRAG_BROKER_URL", "redis://127.0.0.1:9/0")
+    client = Client(Settings.from_env())
+    request = GenerateRequest(
+        prompt=client.upload_prompt(chair_ply), segmenter="whole", idempotency_key="order-7"
+    )
+    with pytest.raises(Unavailable, match="again with the same idempotency key") as refused:
+        client.submit(request)
+    job_id = refused.value.job_id
+    with pytest.raises(Unavailable):  # still down: the retry fails the same way
+        client.submit(request)
+    assert client.status(job_id).state is JobState.failed
+
+    sent: list[uuid.UUID] = []  # the broker is back
+    monkeypatch.setattr(client, "_dispatch", lambda job, priority, task="plan": sent.append(job))
+    assert client.submit(request) == job_id
+    assert sent == [job_id]
+    st = client.status(job_id)
+    assert st.state is JobState.queued and st.error is None and st.finished_at is None
+    assert client.submit(request) == job_id  # queued now: the same key sends nothing again
+    assert sent == [job_id]
+
+    # a job that failed for any other reason stays failed under its key
+    other = GenerateRequest(prompt=request.prompt, segmenter="whole", idempotency_key="order-8")
+    other_id = client.submit(other)
+    service.fail(client.rt, other_id, InvalidPrompt("bad points"))
+    assert client.submit(other) == other_id
+    assert sent == [job_id, other_id]
+    assert client.status(other_id).state is JobState.failed
+
+
+def test_concurrent_submits_with_one_key_leave_no_asset_behind(
+    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A submit whose key lookup found nothing, but whose job insert found the winner's
+    job, made an asset of its own: it is removed, not left with no job and no version."""
+    from storage import repo
+    from storage.models import Asset
+
+    client = Client(Settings.from_env())
+    request = GenerateRequest(
+        prompt=client.upload_prompt(chair_ply), asset_name="one", idempotency_key="k"
+    )
+    winner, created = client._insert_job(request)
+    assert created
+    # the race: this submit looks the key up before the winner commits
+    monkeypatch.setattr(repo, "find_job_by_key", lambda s, key: None)
+    assert client._insert_job(request) == (winner, False)
+    with client.rt.db.session() as s:
+        assert s.query(Asset).count() == 1
 
 
 def test_chord_error_callback_fails_a_running_job_but_keeps_an_earlier_failure(
