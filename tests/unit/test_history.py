@@ -416,3 +416,26 @@ def test_cli_refuses_a_bad_file_and_a_missing_version(
     assert code == 2 and "not_found" in err
     code, _, err = _cli(capsys, "diff", asset, "1", "9")
     assert code == 2 and "no version 9" in err
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_component_labels_agree_with_scipy(seed: int) -> None:
+    """The numpy components (the light install has no scipy) are scipy's, node for node."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from worker.pipeline.importer import component_labels
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 3000))
+    edges = rng.integers(0, n, size=(int(rng.integers(0, 2 * n)), 2))
+    if seed == 0:  # a long path, numbered backwards: the worst order for hooking
+        edges = np.stack([np.arange(n - 1, 0, -1), np.arange(n - 2, -1, -1)], axis=1)
+    labels = component_labels(n, edges)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, expected = connected_components(graph, directed=False)
+    assert len(np.unique(labels)) == count
+    # the same partition, and each label is its component's smallest node
+    for c in range(count):
+        members = np.flatnonzero(expected == c)
+        assert (labels[members] == members.min()).all()

@@ -65,3 +65,24 @@ def test_schema_command_prints_every_wire_model() -> None:
         "CameraSpec",
     ):
         assert name in defs
+
+
+def test_import_splits_a_mesh_by_components_without_scipy_or_networkx(tmp_path: Path) -> None:
+    """`meshrag import` is client work too: a mesh's parts are its connected components,
+    found without scipy or networkx (which trimesh's graph code needs)."""
+    code = (
+        "import sys, json\n"
+        "for m in ('scipy', 'networkx', 'open3d', 'torch'): sys.modules[m] = None  # absent\n"
+        "import trimesh\n"
+        "from worker.client import Client\n"
+        "a = trimesh.creation.box()\n"
+        "b = trimesh.creation.box(); b.apply_translation([3, 0, 0])\n"
+        "obj = trimesh.util.concatenate([a, b]).export(file_type='obj')\n"
+        "info = Client().import_mesh(obj.encode(), filename='boxes.obj')\n"
+        "print(json.dumps([info.parts, info.faces]))\n"
+    )
+    env = {**os.environ, "MESHRAG_HOME": str(tmp_path)}
+    env.pop("MESHRAG_BROKER_URL", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout.splitlines()[-1]) == [2, 24]

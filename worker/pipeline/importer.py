@@ -133,12 +133,9 @@ def components(
     tm.merge_vertices(merge_tex=True, merge_norm=True)
     faces = np.asarray(tm.faces, np.int64)
     vertices = np.asarray(tm.vertices, np.float64)
-    groups = [
-        np.sort(np.asarray(g, np.int64))
-        for g in trimesh.graph.connected_components(
-            tm.face_adjacency, nodes=np.arange(len(faces)), min_len=1
-        )
-    ]
+    labels = component_labels(len(faces), np.asarray(tm.face_adjacency, np.int64))
+    order = np.argsort(labels, kind="stable")  # faces grouped by label, ascending within
+    groups = np.split(order, np.flatnonzero(np.diff(labels[order])) + 1)
     groups.sort(key=lambda g: int(g[0]))
     sizes = np.array([len(g) for g in groups])
     by_size = np.argsort(-sizes, kind="stable")
@@ -161,6 +158,30 @@ def components(
     for i in sorted(big, key=lambda k: int(groups[k][0])):
         out.append(_submesh(vertices, faces, np.sort(np.concatenate(members[i]))))
     return out
+
+
+def component_labels(n: int, edges: IntArray) -> IntArray:
+    """Connected components of the graph on nodes ``0..n-1`` with ``edges`` (e, 2):
+    per node, the smallest node of its component (n,).
+
+    numpy only (trimesh's connected_components needs scipy or networkx, which the light
+    install that runs ``import`` lacks): every edge between two trees hooks the larger
+    root under the smaller, then pointer jumping flattens the trees. Each round at least
+    halves a component's roots, so O(log n) rounds.
+    """
+    parent = np.arange(n, dtype=np.int64)
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    while True:
+        a, b = parent[edges[:, 0]], parent[edges[:, 1]]
+        apart = a != b
+        if not apart.any():
+            return parent
+        np.minimum.at(parent, np.maximum(a, b)[apart], np.minimum(a, b)[apart])
+        while True:
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
 
 
 def _box_distance(point: FloatArray, lo: FloatArray, hi: FloatArray) -> float:
