@@ -81,6 +81,29 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
+@contextmanager
+def _sqlite_file_lock(url: str) -> Iterator[None]:
+    """For a SQLite file, hold an exclusive lock on ``<file>.migrate.lock`` (POSIX
+    ``flock``): processes opening a new database at once (a web server's workers) migrate
+    it one after the other, and the later ones find it at head. Otherwise a no-op; on
+    PostgreSQL an advisory lock does the same."""
+    path = url.split("///", 1)[-1] if url.startswith("sqlite") else ""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: SQLite's own locking is all there is
+        fcntl = None  # type: ignore[assignment]
+    if not path or path == ":memory:" or fcntl is None:
+        yield
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{path}.migrate.lock", "a") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+
+
 class Database:
     """One engine and its session factory."""
 
@@ -102,7 +125,7 @@ class Database:
 
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS))
-        with self.engine.connect() as conn:
+        with _sqlite_file_lock(self.url), self.engine.connect() as conn:
             postgres = conn.dialect.name == "postgresql"
             if postgres:
                 conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _MIGRATION_LOCK})

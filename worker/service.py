@@ -11,13 +11,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 
@@ -54,16 +55,28 @@ class Runtime:
     """Settings plus the database and blob store they name, opened lazily once."""
 
     settings: Settings
+    #: one opening at a time: threads of a web server sharing a Client must get one engine,
+    #: migrated once (cached_property has no lock of its own since Python 3.12)
+    _opening: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     @cached_property
     def db(self) -> Database:
-        db = Database(self.settings.database_url)
-        db.migrate()
-        return db
+        with self._opening:
+            if "db" in self.__dict__:  # another thread opened it while this one waited
+                return cast(Database, self.__dict__["db"])
+            db = Database(self.settings.database_url)
+            db.migrate()
+            self.__dict__["db"] = db
+            return db
 
     @cached_property
     def blobs(self) -> BlobStore:
-        return blob_store_from_url(self.settings.blob_url)
+        with self._opening:
+            if "blobs" in self.__dict__:
+                return cast(BlobStore, self.__dict__["blobs"])
+            store = blob_store_from_url(self.settings.blob_url)
+            self.__dict__["blobs"] = store
+            return store
 
     @classmethod
     def from_env(cls) -> Runtime:
@@ -550,8 +563,6 @@ class _LeaseRenewer:
     def reset(self) -> None:
         """A fresh state: at start, and in a forked child (the parent's lock may have been
         held at the fork, and its thread did not come along)."""
-        import threading
-
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.held: dict[uuid.UUID, tuple[Runtime, float]] = {}  # claim -> (rt, next due)

@@ -105,3 +105,79 @@ def test_a_job_loaded_before_an_update_reads_what_the_update_wrote(db: Database)
         assert job.cancel_requested
         assert repo.cancel_job(s, jid)
         assert job.status == JobState.canceled and job.finished_at is not None
+
+
+def test_processes_opening_a_new_sqlite_database_at_once_all_find_it_migrated(
+    tmp_path: Path,
+) -> None:
+    """A web server's worker processes start together on a fresh embedded home: each
+    migrates, one after the other (a file lock), none fails with "table already exists"."""
+    import subprocess
+    import sys
+    import time
+
+    url = f"sqlite:///{tmp_path / 'fresh' / 'meshrag.db'}"
+    go = tmp_path / "go"
+    code = (
+        "import sys, time, pathlib\n"
+        "from storage.db import Database\n"
+        "db = Database(sys.argv[1])\n"
+        "pathlib.Path(sys.argv[3]).touch()\n"
+        "while not pathlib.Path(sys.argv[2]).exists(): time.sleep(0.001)\n"
+        "db.migrate()\n"
+        "with db.session() as s: s.execute(__import__('sqlalchemy').text('SELECT 1 FROM jobs'))\n"
+    )
+    ready = [tmp_path / f"ready-{i}" for i in range(4)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, url, str(go), str(r)], stderr=subprocess.PIPE, text=True
+        )
+        for r in ready
+    ]
+    deadline = time.monotonic() + 60
+    while not all(r.exists() for r in ready):  # every process imported, engine made
+        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
+        time.sleep(0.01)
+    go.touch()  # all four start migrating at the same moment
+    errors = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0, 0], errors
+    db = Database(url)
+    with db.engine.connect() as conn:
+        assert not compare_metadata(MigrationContext.configure(conn), Base.metadata)
+
+
+def test_threads_sharing_a_runtime_get_one_database_migrated_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Threads of a web server share one Client: the first uses of ``rt.db`` at once must
+    open one engine and migrate once (Python 3.12's cached_property has no lock)."""
+    import threading
+    import time
+
+    from worker.config import Settings
+    from worker.service import Runtime
+
+    migrations: list[int] = []
+    real = Database.migrate
+
+    def slow_migrate(self: Database) -> None:
+        migrations.append(threading.get_ident())
+        time.sleep(0.2)  # the window in which the other threads arrive
+        real(self)
+
+    monkeypatch.setattr(Database, "migrate", slow_migrate)
+    rt = Runtime(Settings.from_env({"MESHRAG_HOME": str(tmp_path / "home")}))
+    barrier = threading.Barrier(8)
+    seen: list[Database] = []
+
+    def first_use() -> None:
+        barrier.wait()
+        seen.append(rt.db)
+
+    threads = [threading.Thread(target=first_use) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert len(seen) == 8 and len({id(d) for d in seen}) == 1
+    assert len(migrations) == 1
