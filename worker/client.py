@@ -39,7 +39,7 @@ from schemas.requests import EditRequest, GenerateRequest, PartOps
 from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.models import Asset, AssetVersion
-from worker.config import Settings
+from worker.config import ConfigError, Settings
 from worker.pipeline.plugins import Registry
 from worker.service import Runtime, fail, put_blob
 
@@ -296,6 +296,8 @@ class Client:
         broker cannot be reached (the job is kept, failed with code ``unavailable``, until
         the same request and key are submitted again).
         """
+        if self.settings.embedded:
+            _check_embedded_install()
         base_id: uuid.UUID | None = None
         if isinstance(request, EditRequest):
             from worker.edits import check_edit
@@ -545,6 +547,40 @@ class Client:
 
 
 EXPORT_FORMATS = ("glb", "obj", "ply")
+
+
+#: what running a job in this process needs beyond the light install (the `worker` extra)
+EMBEDDED_NEEDS = ("open3d", "scipy")
+
+
+def _check_embedded_install() -> None:
+    """Embedded mode runs the job in this process: refuse it before a job exists when the
+    worker's libraries are not installed (a light install meant to submit to workers)."""
+    missing = [m for m in EMBEDDED_NEEDS if not _installed(m)]
+    if missing:
+        raise ConfigError(
+            "MESHRAG_BROKER_URL is unset, so jobs run in this process (embedded), which "
+            f"needs the worker extra: pip install 'meshrag[worker]' (missing: "
+            f"{', '.join(missing)}); or set MESHRAG_BROKER_URL to submit to workers"
+        )
+
+
+_FOUND: set[str] = set()
+
+
+def _installed(module: str) -> bool:
+    """Whether ``module`` can be imported, without importing it (found ones are cached)."""
+    import importlib.util
+
+    if module not in _FOUND:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError, AttributeError):  # sys.modules[module] is None
+            found = False
+        if not found:
+            return False
+        _FOUND.add(module)
+    return True
 
 
 def export_format(out: Path, fmt: str | None = None) -> str:

@@ -86,3 +86,41 @@ def test_import_splits_a_mesh_by_components_without_scipy_or_networkx(tmp_path: 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout.splitlines()[-1]) == [2, 24]
+
+
+def test_embedded_submit_without_the_worker_extra_is_refused_before_a_job_exists(
+    tmp_path: Path,
+) -> None:
+    """A light install with MESHRAG_BROKER_URL unset would run jobs in-process, where
+    they can only fail: refused at submit, naming the extra and the broker variable."""
+    code = (
+        "import sys, json\n"
+        "sys.modules['open3d'] = None  # not installed\n"
+        "from schemas import GenerateRequest\n"
+        "from worker.client import Client\n"
+        "from worker.config import ConfigError\n"
+        "from storage.models import Asset, Job\n"
+        "c = Client()\n"
+        "prompt = c.upload_prompt(sys.argv[1])\n"
+        "try:\n"
+        "    c.submit(GenerateRequest(prompt=prompt))\n"
+        "except ConfigError as exc:\n"
+        "    message = str(exc)\n"
+        "with c.rt.db.session() as s:\n"
+        "    rows = [s.query(Job).count(), s.query(Asset).count()]\n"
+        "print(json.dumps([message, rows]))\n"
+    )
+    from worker.pipeline.samples import chair, sample_surface, write_ply
+
+    cloud = tmp_path / "chair.ply"
+    cloud.write_bytes(write_ply(sample_surface(chair(0), 512, seed=0)))
+    env = {**os.environ, "MESHRAG_HOME": str(tmp_path / "home")}
+    env.pop("MESHRAG_BROKER_URL", None)
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(cloud)], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    message, rows = json.loads(out.stdout.splitlines()[-1])
+    assert "pip install 'meshrag[worker]' (missing: open3d)" in message
+    assert "MESHRAG_BROKER_URL" in message
+    assert rows == [0, 0]
