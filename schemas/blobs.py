@@ -14,7 +14,10 @@ class BlobRef(BaseModel):
 
     model_config = ConfigDict(frozen=True)
 
-    key: str = Field(description="sha256 hex digest of the content")
+    key: str = Field(
+        description="sha256 hex digest of the content",
+        json_schema_extra={"pattern": _SHA256.pattern},  # checked by the validator below
+    )
     size: int = Field(ge=0, description="content length in bytes")
     media_type: str = Field(default="application/octet-stream")
 

@@ -11,7 +11,7 @@ share one scale and centre unless their cameras say otherwise.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -67,10 +67,14 @@ class CameraSpec(BaseModel):
     distance: float = Field(default=2.0, gt=0.0, le=1e6)
 
 
+def all_given(properties: dict[str, Any]) -> dict[str, Any]:
+    """A JSON Schema that matches an object holding all of ``properties`` as given (so
+    ``{"not": all_given(...)}`` refuses them together; a null one does not count)."""
+    return {"required": sorted(properties), "properties": properties}
+
+
 class ImageViewRef(BaseModel):
     """One view of an image prompt: the stored image and where it was seen from."""
-
-    model_config = ConfigDict(extra="forbid")
 
     blob: BlobRef
     view: ViewLabel | None = Field(
@@ -78,6 +82,14 @@ class ImageViewRef(BaseModel):
     )
     camera: CameraSpec | None = None
     filename: str | None = Field(default=None, max_length=255)
+
+    # the validators' rules, for the JSON Schema (other languages): not both view and camera
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "not": all_given({"view": {"type": "string"}, "camera": {"type": "object"}})
+        },
+    )
 
     @model_validator(mode="after")
     def _label_or_camera(self) -> ImageViewRef:
@@ -94,7 +106,7 @@ class ImagePrompt(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["image"] = "image"
-    views: list[ImageViewRef]
+    views: list[ImageViewRef] = Field(json_schema_extra={"minItems": 1, "maxItems": MAX_VIEWS})
     sample_points: int = Field(default=8192, ge=64, le=1_000_000)
 
     @field_validator("views")
@@ -111,7 +123,9 @@ class TextPrompt(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["text"] = "text"
-    text: str
+    text: str = Field(  # the validator strips, then counts: the pattern says the same
+        json_schema_extra={"pattern": rf"^\s*\S([\s\S]{{0,{MAX_TEXT_CHARS - 2}}}\S)?\s*$"}
+    )
     sample_points: int = Field(default=8192, ge=64, le=1_000_000)
 
     @field_validator("text")

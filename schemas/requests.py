@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt
+from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt, all_given
 
 #: The default pipeline: convex decomposition, then per part the hull when it is nearly
 #: convex and the shrink-wrapped hull otherwise (see ``worker/pipeline/generate``).
@@ -49,6 +49,18 @@ def _finite_numbers(config: dict[str, Any]) -> dict[str, Any]:
 PluginConfig = Annotated[dict[str, Any], AfterValidator(_finite_numbers)]
 
 
+#: JSON Schema pieces for the validators' rules
+_CLOUD = {"properties": {"kind": {"const": "point_cloud"}}, "required": ["kind"]}
+_NOT_IMAGE = {"properties": {"kind": {"enum": ["point_cloud", "parts"]}}, "required": ["kind"]}
+
+
+def _base_from_one(schema: dict[str, Any]) -> None:
+    """``base_version``'s number starts at 1 (the validator says so; the schema too)."""
+    for option in schema.get("anyOf", []):
+        if option.get("type") == "integer":
+            option["minimum"] = 1
+
+
 class GenerateRequest(BaseModel):
     """Generate a mesh from a prompt; the result becomes the next version of an asset.
 
@@ -56,7 +68,21 @@ class GenerateRequest(BaseModel):
     to create a new one.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    # the validator's rules, for the JSON Schema: one asset selector; no lifter for a cloud
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "allOf": [
+                {
+                    "not": all_given(
+                        {"asset_id": {"type": "string"}, "asset_name": {"type": "string"}}
+                    )
+                },
+                {"not": all_given({"prompt": _CLOUD, "lifter": {"type": "string"}})},
+                {"not": all_given({"prompt": _CLOUD, "lifter_config": {"minProperties": 1}})},
+            ]
+        },
+    )
 
     prompt: Prompt
     asset_id: uuid.UUID | None = None
@@ -97,7 +123,16 @@ class PartOps(BaseModel):
     region given as points, in the asset's frame. Nothing else is generated.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(  # JSON Schema: at least one operation, as the validator says
+        extra="forbid",
+        json_schema_extra={
+            "anyOf": [
+                all_given({"remove": {"minItems": 1}}),
+                all_given({"regenerate": {"minItems": 1}}),
+                all_given({"add": {"type": "object"}}),
+            ]
+        },
+    )
 
     kind: Literal["parts"] = "parts"
     remove: list[str] = Field(default_factory=list, max_length=1000)
@@ -132,10 +167,20 @@ class EditRequest(BaseModel):
     head stays where it is).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(  # JSON Schema: only image guidance is lifted
+        extra="forbid",
+        json_schema_extra={
+            "allOf": [
+                {"not": all_given({"guidance": _NOT_IMAGE, "lifter": {"type": "string"}})},
+                {"not": all_given({"guidance": _NOT_IMAGE, "lifter_config": {"minProperties": 1}})},
+            ]
+        },
+    )
 
     asset_id: uuid.UUID
-    base_version: int | Literal["head"] = Field(default="head", description="a number or head")
+    base_version: int | Literal["head"] = Field(
+        default="head", description="a number or head", json_schema_extra=_base_from_one
+    )
     guidance: Guidance
     branch: bool = False
     explained: float = Field(

@@ -1,0 +1,82 @@
+"""`meshrag schema` says what the models accept: a payload the models refuse is refused by
+the JSON Schema too (a backend in another language validates against it), and one they
+accept passes it."""
+
+from __future__ import annotations
+
+import uuid
+from typing import Any
+
+import jsonschema
+import pytest
+from pydantic import BaseModel, ValidationError
+
+from schemas import EditRequest, GenerateRequest, ImagePrompt, PartOps, TextPrompt, json_schema
+from schemas.blobs import BlobRef
+from schemas.prompts import ImageViewRef
+
+KEY = "ab" * 32
+BLOB = {"key": KEY, "size": 10}
+CLOUD = {"kind": "point_cloud", "format": "ply", "blob": BLOB}
+VIEW = {"blob": BLOB, "view": "front"}
+ASSET = str(uuid.UUID(int=7))
+
+
+def _validator(model: type[BaseModel]) -> jsonschema.Draft202012Validator:
+    document = json_schema()
+    return jsonschema.Draft202012Validator(
+        {"$ref": f"#/$defs/{model.__name__}", "$defs": document["$defs"]}
+    )
+
+
+GOOD: list[tuple[type[BaseModel], dict[str, Any]]] = [
+    (BlobRef, BLOB),
+    (ImagePrompt, {"views": [VIEW] * 8}),
+    (TextPrompt, {"text": "  a round table  "}),
+    (TextPrompt, {"text": " " * 50 + "x" * 1000 + " " * 50}),  # stripped, then counted
+    (ImageViewRef, {"blob": BLOB, "camera": {"azimuth": 30}}),
+    (PartOps, {"remove": ["0"]}),
+    (PartOps, {"add": CLOUD, "remove": []}),
+    (GenerateRequest, {"prompt": CLOUD, "asset_name": "chair", "asset_id": None}),
+    (GenerateRequest, {"prompt": {"kind": "text", "text": "a lamp"}, "lifter": "text_library"}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "base_version": 1}),
+    (EditRequest, {"asset_id": ASSET, "guidance": {"kind": "image", "views": [VIEW]},
+                   "lifter": "visual_hull"}),
+]  # fmt: skip
+
+BAD: list[tuple[type[BaseModel], dict[str, Any]]] = [
+    (BlobRef, {"key": "not-a-hash", "size": 1}),
+    (BlobRef, {"key": KEY.upper(), "size": 1}),
+    (ImagePrompt, {"views": []}),
+    (ImagePrompt, {"views": [VIEW] * 9}),
+    (TextPrompt, {"text": ""}),
+    (TextPrompt, {"text": " \n\t "}),
+    (TextPrompt, {"text": "x" * 1001}),
+    (ImageViewRef, {"blob": BLOB, "view": "front", "camera": {"azimuth": 30}}),
+    (PartOps, {"kind": "parts"}),
+    (PartOps, {"remove": [], "regenerate": [], "add": None}),
+    (GenerateRequest, {"prompt": CLOUD, "asset_id": ASSET, "asset_name": "chair"}),
+    (GenerateRequest, {"prompt": CLOUD, "lifter": "visual_hull"}),
+    (GenerateRequest, {"prompt": CLOUD, "lifter_config": {"a": 1}}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "base_version": 0}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "lifter": "visual_hull"}),
+    (EditRequest, {"asset_id": ASSET, "guidance": {"kind": "parts", "remove": ["1"]},
+                   "lifter_config": {"a": 1}}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("model, payload", GOOD, ids=lambda v: getattr(v, "__name__", ""))
+def test_what_the_models_accept_the_schema_accepts(
+    model: type[BaseModel], payload: dict[str, Any]
+) -> None:
+    model.model_validate(payload)
+    _validator(model).validate(payload)
+
+
+@pytest.mark.parametrize("model, payload", BAD, ids=lambda v: getattr(v, "__name__", ""))
+def test_what_the_models_refuse_the_schema_refuses(
+    model: type[BaseModel], payload: dict[str, Any]
+) -> None:
+    with pytest.raises(ValidationError):
+        model.model_validate(payload)
+    assert not _validator(model).is_valid(payload), payload
