@@ -29,6 +29,9 @@ class Stage(StrEnum):
 
     load = "load"
     lift = "lift"
+    #: an edit's alignment of the base to the guidance and the residual (in ``stage_seconds``
+    #: only: it runs inside the job's load step)
+    align = "align"
     segment = "segment"
     generate = "generate"
     retrieve = "retrieve"
