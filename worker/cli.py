@@ -249,8 +249,9 @@ def _run_here(
     if st.state is not JobState.succeeded or st.result is None:
         msg = st.error.message if st.error else st.state.value
         print(f"meshrag: {noun} {job_id} {st.state.value}: {msg}", file=sys.stderr)
-        if args.json:
-            print(json.dumps({"job": str(job_id), "state": st.state.value, "error": msg}))
+        if args.json:  # the error as `status --json` gives it: code, message, stage
+            error = st.error.model_dump(mode="json") if st.error else None
+            print(json.dumps({"job": str(job_id), "state": st.state.value, "error": error}))
         return 1
     if out is not None:
         client.export(st.result.asset_id, out, version=st.result.version)
@@ -1083,12 +1084,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except Unavailable as exc:  # temporary: the same command may work later
-        print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
-        return EXIT_TEMPFAIL
     except MeshragError as exc:
         print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
-        return 2
+        if getattr(args, "json", False):  # a script reading stdout learns why, too
+            print(json.dumps({"error": exc.info().model_dump(mode="json")}))
+        # Unavailable is temporary: the same command may work later
+        return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
     except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail

@@ -173,9 +173,12 @@ def test_edit_removes_a_part_and_refuses_a_stale_base(tmp_path: Path, chair_ply:
     assert edit["kept"] == first["parts"] - 1 and edit["new_parts"] == 0
     assert len(trimesh.load(out, file_type="glb").graph.nodes_geometry) == first["parts"] - 1
     stale = meshrag(
-        home, "edit", asset, "--base", "1", "--remove-part", "1", "--quiet", check=False
+        home, "edit", asset, "--base", "1", "--remove-part", "1", "--quiet", "--json", check=False
     )
     assert stale.returncode == 1 and "no longer the head" in stale.stderr
+    failed = json.loads(stale.stdout)  # the error as `status --json` gives it
+    assert failed["state"] == "failed" and failed["error"]["code"] == "conflict"
+    assert "no longer the head" in failed["error"]["message"]
     branch = json.loads(
         meshrag(
             home,

@@ -264,3 +264,16 @@ def test_an_unreachable_broker_exits_75_naming_the_retry(
     err = capsys.readouterr().err
     assert err.startswith("meshrag: unavailable: could not enqueue job "), err
     assert "again with the same idempotency key" in err and "Traceback" not in err
+
+
+def test_a_refusal_with_json_prints_the_error_on_stdout_too(
+    home: Path, cloud: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    assert main(["generate", str(cloud), "--quiet", "--json", "--batch-size", "0"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith("meshrag: invalid_request: ")
+    (line,) = captured.out.splitlines()
+    error = json.loads(line)["error"]
+    assert error["code"] == "invalid_request" and "batch_size" in error["message"]
