@@ -465,9 +465,18 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
 def lock_unfinished(session: Session, job_id: uuid.UUID) -> JobSeconds | None:
     """Lock the job's row (``FOR UPDATE``): its seconds so far while it is unfinished,
     None once it finished. Two finalizers of one job (a redelivered message, a requeue)
-    commit one version between them: the second waits here, then sees it finished."""
+    commit one version between them: the second waits here, then sees it finished.
+
+    A cancel requested meanwhile (during retrieve or assemble) is honoured here, at the
+    last moment before a version would be committed: the job is canceled, None returned.
+    """
     job = _lock_job(session, job_id)
-    return None if job.status in FINISHED else job.seconds
+    if job.status in FINISHED:
+        return None
+    if job.cancel_requested:
+        cancel_job(session, job_id)
+        return None
+    return job.seconds
 
 
 def planning_jobs(session: Session, since: datetime) -> int:

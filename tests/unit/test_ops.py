@@ -65,6 +65,25 @@ def test_a_running_job_stops_at_its_next_batch_with_no_version(
     assert service.cancel(rt, job_id) == "canceled"
 
 
+def test_a_cancel_during_finalize_leaves_no_version(rt: Runtime, chair_ply: Path) -> None:
+    """Asked while the parts are being placed, a cancel is honoured before the commit."""
+    job_id = _job(rt, chair_ply)
+    assert service.plan(rt, job_id) == [0]
+    assert service.generate_batch(rt, job_id, 0)["status"] == "done"
+    answers: list[str] = []
+
+    def cancel_once(stage: str, fraction: float) -> None:
+        if stage == "retrieve" and not answers:
+            answers.append(service.cancel(rt, job_id))
+
+    assert service.finalize(rt, job_id, on_progress=cancel_once) is None
+    assert answers == ["running"]
+    job = _state(rt, job_id)
+    assert job.status == "canceled" and job.result is None
+    with rt.db.session() as s:
+        assert s.query(AssetVersion).filter_by(job_id=job_id).count() == 0
+
+
 def test_a_job_whose_plan_keeps_being_redelivered_gives_up(rt: Runtime, chair_ply: Path) -> None:
     rt = Runtime(dataclasses.replace(rt.settings, max_attempts=2))
     job_id = _job(rt, chair_ply)
