@@ -35,6 +35,9 @@ def visibility_timeout_s() -> float:
     return value
 
 
+#: seconds a broker or result-backend read may block before it fails
+SOCKET_TIMEOUT_S = 10.0
+
 TASK_PLAN = "meshrag.plan"
 TASK_GENERATE = "meshrag.generate_parts"
 TASK_FINALIZE = "meshrag.finalize"
@@ -67,13 +70,28 @@ def make_app(settings: Settings | None = None) -> Celery:
         task_soft_time_limit=TASK_TIME_LIMIT_S - 60,
         broker_transport_options={
             "visibility_timeout": visibility,
-            # how often a worker looks for messages past the visibility timeout
+            # how often a worker looks for messages past the visibility timeout (kombu scans
+            # only every `throttle`-th time: 1 makes the interval the period)
             "unacked_restore_interval": min(10.0, max(1.0, visibility / 2)),
+            "unacked_restore_throttle": 1,
             "queue_order_strategy": "priority",
             "priority_steps": list(range(10)),
             "socket_connect_timeout": 5,
+            # a broker that accepts connections but never answers: fail within seconds
+            # (`health`, submit) instead of waiting forever on a read
+            "socket_timeout": SOCKET_TIMEOUT_S,
         },
-        result_backend_transport_options={"visibility_timeout": visibility},
+        result_backend_transport_options={
+            "visibility_timeout": visibility,
+            "socket_connect_timeout": 5,
+            "socket_timeout": SOCKET_TIMEOUT_S,
+        },
+        # A task's result that cannot be stored (Redis restarting) is retried, with backoff,
+        # for about two minutes: else the task counts as failed and its chord's error
+        # callback runs, though the work is done (the callback then finalizes the job).
+        result_backend_always_retry=True,
+        result_backend_max_retries=30,
+        result_backend_max_sleep_between_retries_ms=5000,
         result_expires=24 * 3600,
         task_queues=[Queue(q) for q in QUEUES],
         task_default_queue="front",

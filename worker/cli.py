@@ -388,7 +388,8 @@ def cmd_reap(args: argparse.Namespace) -> int:
     else:
         for job, action in found:
             print(f"{job} {action}")
-    return 0
+    # a job that could not be requeued (the broker is down): a cron job should hear of it
+    return 1 if any(a.startswith("error") for _, a in found) else 0
 
 
 def cmd_health(args: argparse.Namespace) -> int:

@@ -410,7 +410,9 @@ class Client:
         self, stale_after_s: float | None = None, requeue: bool = True
     ) -> list[tuple[uuid.UUID, str]]:
         """Requeue (while attempts are left, distributed mode) or fail the running jobs
-        that have not moved for ``stale_after_s`` (default MESHRAG_STALE_AFTER_S)."""
+        that have not moved for ``stale_after_s`` (default MESHRAG_STALE_AFTER_S); a job
+        whose queue has messages waiting (a backlog) is left alone, and a requeue the
+        broker refuses is reported per job (``worker.service.reap``)."""
         from worker.service import reap
 
         def again(job_id: uuid.UUID) -> None:
@@ -419,15 +421,36 @@ class Client:
             with self.rt.db.session() as s:
                 priority = repo.get_job(s, job_id).priority
             if resume_with(self.rt, job_id) == "finalize":
-                with self.rt.db.session() as s:
-                    repo.touch_job(s, job_id, count_attempt=True)
                 self._dispatch(job_id, priority, task="finalize")
+                with self.rt.db.session() as s:  # plan counts its own attempts
+                    repo.touch_job(s, job_id, count_attempt=True)
             else:
                 self._dispatch(job_id, priority)
 
+        distributed = requeue and not self.settings.embedded
         return reap(
-            self.rt, stale_after_s, again if requeue and not self.settings.embedded else None
+            self.rt,
+            stale_after_s,
+            again if distributed else None,
+            self.waiting if distributed else None,
         )
+
+    def waiting(self, queue: str) -> int:
+        """How many messages wait in ``queue`` on the broker (all priorities), not counting
+        those a worker holds; 0 for a queue the broker does not know yet."""
+        from amqp.exceptions import ChannelError
+
+        from worker.app import make_app
+
+        if self._celery is None:
+            self._celery = make_app(self.settings)
+        with self._celery.connection_for_write() as conn:
+            try:
+                return int(
+                    conn.default_channel.queue_declare(queue=queue, passive=True).message_count
+                )
+            except ChannelError:  # Redis drops an empty queue's list: none waiting
+                return 0
 
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
         jid = parse_id(job_id, "job")

@@ -1037,15 +1037,31 @@ def cancel(rt: Runtime, job_id: uuid.UUID) -> str:
         return repo.request_cancel(s, job_id)
 
 
+def waits_on(status: str, stage: str | None) -> str:
+    """The queue a queued or running job's next message is on: ``front`` until it is
+    planned, ``gpu`` while it generates, ``finalize`` after."""
+    if status == JobState.queued.value or stage in (None, Stage.load, Stage.lift, Stage.segment):
+        return "front"
+    return "gpu" if stage == Stage.generate else "finalize"
+
+
 def reap(
     rt: Runtime,
     stale_after_s: float | None = None,
     requeue: Callable[[uuid.UUID], None] | None = None,
+    waiting: Callable[[str], int] | None = None,
 ) -> list[tuple[uuid.UUID, str]]:
     """Find running jobs whose row has not moved for ``stale_after_s`` (default
     MESHRAG_STALE_AFTER_S) — their worker was lost and no message is left to redeliver.
     Each is requeued with ``requeue(job_id)`` while it has attempts left, else failed with
-    a message. Returns (job id, "requeued" | "failed") per job found."""
+    a message.
+
+    ``waiting(queue)`` is how many messages wait in a queue: a stale job whose queue
+    (:func:`waits_on`) has messages waiting is behind a backlog (no worker free, or none
+    running), not lost, and is left alone. A requeue that fails (the broker is down) is
+    reported and leaves that job as it was; the other jobs are still handled.
+
+    Returns (job id, "requeued" | "failed" | "waiting" | "error: …") per job found."""
     from datetime import timedelta
 
     from storage.models import utcnow
@@ -1060,14 +1076,33 @@ def reap(
         stale = [
             (j.id, j.attempts, j.stage, j.status, j.created_at) for j in repo.stale_jobs(s, cutoff)
         ]
+    depths: dict[str, int | BaseException] = {}
     for job_id, attempts, stage, status, created in stale:
         queued = status == JobState.queued.value
+        if waiting is not None:
+            queue = waits_on(status, stage)
+            if queue not in depths:
+                try:
+                    depths[queue] = waiting(queue)
+                except Exception as exc:  # the broker is down: say so, decide nothing
+                    depths[queue] = exc
+            depth = depths[queue]
+            if isinstance(depth, BaseException):
+                out.append((job_id, f"error: {type(depth).__name__}: {depth}"))
+                continue
+            if depth > 0:
+                out.append((job_id, "waiting"))
+                continue
         created = _aware(created)
         left = created > never_started if queued else attempts < rt.settings.max_attempts
         if requeue is not None and left:
+            try:
+                requeue(job_id)
+            except Exception as exc:  # not sent: the job keeps its clock for the next reap
+                out.append((job_id, f"error: {type(exc).__name__}: {exc}"))
+                continue
             with rt.db.session() as s:
                 repo.touch_job(s, job_id)
-            requeue(job_id)
             out.append((job_id, "requeued"))
             continue
         where = "before it started" if queued else f"in stage {stage}"

@@ -16,6 +16,7 @@ from celery import chord
 from celery.signals import after_setup_logger, worker_process_init
 
 from schemas.errors import ErrorCode, ErrorInfo, MeshragError
+from schemas.jobs import JobState
 from worker import service
 from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, app, task_id
 from worker.service import Runtime
@@ -253,6 +254,29 @@ def finalize(self: Any, job_id: str) -> dict[str, Any]:
     }
 
 
+def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
+    """Whether the chord's failure is only its bookkeeping: the job is unfinished and every
+    part is generated or failed (a header task's result could not be stored, with Redis
+    restarting). Then finalize is sent, counted as an attempt (a finalize that keeps
+    failing ends the job at MESHRAG_MAX_ATTEMPTS, not in a loop), and True returned."""
+    from storage import repo
+
+    rt = runtime()
+    with rt.db.session() as s:
+        job = repo.get_job(s, job_id)
+        if JobState(job.status).finished:
+            return True  # a task already ended it, with its own message
+        if job.attempts >= rt.settings.max_attempts:
+            return False
+    if service.resume_with(rt, job_id) != "finalize":
+        return False
+    with rt.db.session() as s:
+        repo.touch_job(s, job_id, count_attempt=True)
+    log.warning("chord of job %s failed (%s) with every part settled: finalizing", job_id, exc)
+    finalize.si(str(job_id)).set(task_id=task_id(job_id, "finalize")).apply_async()
+    return True
+
+
 @app.task(name=TASK_ON_ERROR)
 def on_chord_error(
     request: Any, exc: BaseException | None = None, traceback: Any = None, job_id: str | None = None
@@ -262,6 +286,8 @@ def on_chord_error(
         job_id = exc if isinstance(exc, str) else None
         exc = None
     if job_id is None:
+        return
+    if _finalize_instead(uuid.UUID(job_id), exc):
         return
     message = f"{type(exc).__name__}: {exc}" if exc is not None else "a chord task failed"
     service.fail(

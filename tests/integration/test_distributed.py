@@ -338,3 +338,17 @@ def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
     assert dclient.wait(first, timeout=180).state is JobState.succeeded
     with dclient.rt.db.session() as s:
         assert s.query(AssetVersion).filter_by(job_id=second).count() == 0
+
+
+def test_waiting_counts_a_queues_messages_over_priorities(dclient: Client) -> None:
+    """What the reaper asks the broker before it calls a job lost: messages of every
+    priority waiting in its queue (none for a queue Redis has dropped)."""
+    queue = f"nobody-{uuid.uuid4().hex[:8]}"
+    assert dclient.waiting(queue) == 0
+    assert dclient._celery is not None
+    for priority in (0, 3, 9):
+        dclient._celery.send_task("meshrag.none", queue=queue, priority=priority)
+    assert dclient.waiting(queue) == 3
+    with dclient._celery.connection_for_write() as conn:
+        conn.default_channel.queue_purge(queue)
+    assert dclient.waiting(queue) == 0

@@ -125,3 +125,51 @@ def test_worker_default_node_name_is_unique_per_process() -> None:
 
     assert default_hostname(["front"]) == f"front-{os.getpid()}@%h"
     assert default_hostname(["front", "gpu"]).startswith("front+gpu-")
+
+
+def test_a_chord_error_with_every_part_settled_finalizes_the_job(
+    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A batch finished but Celery could not store its result (Redis restarting): the chord
+    fails though the work is done. The callback sends finalize, counted as an attempt,
+    instead of failing the job; at the attempt limit it fails the job as before."""
+    from worker import tasks
+
+    client = Client(Settings.from_env())
+    monkeypatch.setattr(tasks, "_runtime", client.rt)
+    sent: list[tuple[str, str]] = []
+
+    class Sig:
+        def __init__(self, job: str) -> None:
+            self.job = job
+
+        def set(self, task_id: str) -> Sig:
+            self.task_id = task_id
+            return self
+
+        def apply_async(self) -> None:
+            sent.append((self.job, self.task_id))
+
+    monkeypatch.setattr(tasks.finalize, "si", Sig)
+    job = client._insert_job(GenerateRequest(prompt=client.upload_prompt(chair_ply)))[0]
+    assert service.plan(client.rt, job) == [0]
+    assert service.generate_batch(client.rt, job, 0)["status"] == "done"
+    before = client.status(job).attempts
+
+    tasks.on_chord_error(None, ConnectionError("result store down"), None, job_id=str(job))
+    assert [j for j, _ in sent] == [str(job)] and sent[0][1].startswith(f"{job}.finalize.")
+    st = client.status(job)
+    assert st.state is JobState.running and st.attempts == before + 1
+    assert service.finalize(client.rt, job) is not None  # what the sent task does
+    assert client.status(job).state is JobState.succeeded
+
+    # the same failure at the attempt limit: the job fails, nothing is sent
+    job2 = client._insert_job(GenerateRequest(prompt=client.upload_prompt(chair_ply), seed=1))[0]
+    assert service.plan(client.rt, job2) == [0]
+    service.generate_batch(client.rt, job2, 0)
+    while client.status(job2).attempts < client.settings.max_attempts:
+        tasks.on_chord_error(None, ConnectionError("down"), None, job_id=str(job2))
+    tasks.on_chord_error(None, ConnectionError("down"), None, job_id=str(job2))
+    st2 = client.status(job2)
+    assert st2.state is JobState.failed and st2.error is not None
+    assert "ConnectionError: down" in st2.error.message

@@ -123,6 +123,55 @@ def test_the_reaper_requeues_then_fails_stale_jobs(rt: Runtime, chair_ply: Path)
     assert job.status == "failed" and "no progress for more than 3600 s" in job.error["message"]  # type: ignore[index]
 
 
+def test_the_reaper_leaves_a_backlog_alone_and_reports_a_refused_requeue(
+    rt: Runtime, chair_ply: Path
+) -> None:
+    """A job whose queue has messages waiting is behind a backlog, not lost: it is neither
+    requeued nor failed, however long it waits. A requeue the broker refuses is reported,
+    leaves that job's clock as it was, and does not stop the reaper."""
+    queued, planned = _job(rt, chair_ply), _job(rt, chair_ply)
+    assert service.plan(rt, planned) == [0]  # running, waiting for the gpu queue
+    old = utcnow() - timedelta(hours=30)  # ten times past every limit
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == planned).values(updated_at=old))
+        s.execute(update(Job).where(Job.id == queued).values(updated_at=old, created_at=old))
+    depth = {"front": 3, "gpu": 1, "finalize": 0}
+    asked: list[str] = []
+
+    def waiting(queue: str) -> int:
+        asked.append(queue)
+        return depth[queue]
+
+    requeued: list[uuid.UUID] = []
+    found = dict(service.reap(rt, 3600, requeued.append, waiting))
+    assert found == {queued: "waiting", planned: "waiting"} and requeued == []
+    assert sorted(asked) == ["front", "gpu"]  # once per queue
+    assert {_state(rt, j).status for j in (queued, planned)} == {"queued", "running"}
+
+    def refused(job_id: uuid.UUID) -> None:
+        if job_id == queued:
+            raise ConnectionError("broker down")
+        requeued.append(job_id)
+
+    depth.update(front=0, gpu=0)  # the queues drained: their messages were lost
+    recent = utcnow() - timedelta(hours=2)  # within a never-started job's attempts
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == queued).values(updated_at=old, created_at=recent))
+    found = dict(service.reap(rt, 3600, refused, waiting))
+    assert found[queued] == "error: ConnectionError: broker down"
+    assert found[planned] == "requeued" and requeued == [planned]
+    assert _state(rt, queued).updated_at.replace(tzinfo=None) == old.replace(tzinfo=None)
+
+    def down(queue: str) -> int:
+        raise ConnectionError("no broker")
+
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == planned).values(updated_at=old))
+    found = dict(service.reap(rt, 3600, requeued.append, down))
+    assert set(found.values()) == {"error: ConnectionError: no broker"}
+    assert _state(rt, planned).status == "running"
+
+
 def test_transient_errors_are_retried_with_backoff_and_others_are_not() -> None:
     import sqlalchemy.exc
 
