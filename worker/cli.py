@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy.exc
 from pydantic import ValidationError
 
 from schemas.errors import InvalidRequest, MeshragError, Unavailable
@@ -1091,6 +1092,12 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"error": exc.info().model_dump(mode="json")}))
         # Unavailable is temporary: the same command may work later
         return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
+    except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
+        # the database is down or unreachable: temporary, and not the job's failure
+        reason = str(exc.orig) if getattr(exc, "orig", None) is not None else str(exc)
+        first = reason.strip().splitlines()[0] if reason.strip() else type(exc).__name__
+        print(f"meshrag: unavailable: the database did not answer: {first}", file=sys.stderr)
+        return EXIT_TEMPFAIL
     except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail

@@ -473,10 +473,27 @@ class Client:
             )
 
     def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.1) -> JobStatus:
-        """Poll the database until the job finishes; TimeoutError after ``timeout``."""
+        """Poll the database until the job finishes; TimeoutError after ``timeout``.
+
+        A database that stops answering meanwhile (a restart, a failover) is polled on, at
+        most every 0.5 s, until ``timeout``: the job runs on, and its status is read when the
+        database is back. Unavailable if it is still away at the deadline.
+        """
+        from sqlalchemy.exc import InterfaceError, OperationalError
+
         deadline = time.monotonic() + timeout
         while True:
-            st = self.status(job_id)
+            try:
+                st = self.status(job_id)
+            except (OperationalError, InterfaceError) as exc:
+                if time.monotonic() > deadline:
+                    raise Unavailable(
+                        f"could not read job {job_id}'s status for {timeout:.0f} s: the "
+                        f"database is unavailable ({type(exc).__name__})",
+                        job_id=job_id,
+                    ) from exc
+                time.sleep(max(poll, 0.5))
+                continue
             if st.state.finished:
                 return st
             if time.monotonic() > deadline:

@@ -277,3 +277,44 @@ def test_a_refusal_with_json_prints_the_error_on_stdout_too(
     (line,) = captured.out.splitlines()
     error = json.loads(line)["error"]
     assert error["code"] == "invalid_request" and "batch_size" in error["message"]
+
+
+def test_a_database_that_does_not_answer_exits_75_in_one_line(
+    home: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MESHRAG_DATABASE_URL", "postgresql+psycopg://u@127.0.0.1:9/none")
+    assert main(["status", str(uuid.uuid4())]) == 75
+    err = capsys.readouterr().err
+    assert err.startswith("meshrag: unavailable: the database did not answer: ")
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`status --wait` and Client.wait outlive a database restart: the job runs on."""
+    import sqlalchemy.exc
+
+    from schemas import JobState, JobStatus, Unavailable
+
+    client = Client(Settings.from_env())
+    job = uuid.uuid4()
+    from datetime import UTC, datetime
+
+    now = datetime.now(UTC)
+    done = JobStatus(
+        job_id=job, asset_id=None, state=JobState.succeeded, created_at=now, updated_at=now
+    )
+    answers: list[object] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 2
+    answers.append(done)
+
+    def status(job_id: object) -> JobStatus:
+        answer = answers.pop(0)
+        if isinstance(answer, Exception):
+            raise answer
+        assert isinstance(answer, JobStatus)
+        return answer
+
+    monkeypatch.setattr(client, "status", status)
+    assert client.wait(job, timeout=30, poll=0.01) == done
+    answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
+    with pytest.raises(Unavailable, match="database is unavailable"):
+        client.wait(job, timeout=0.6, poll=0.01)
