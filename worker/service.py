@@ -1151,7 +1151,8 @@ def fail(rt: Runtime, job_id: uuid.UUID, exc: BaseException | ErrorInfo) -> bool
         info = exc if isinstance(exc, ErrorInfo) else error_info(exc, stage)
         changed = repo.fail_job(s, job_id, info)
     if changed:
-        log.warning("job %s failed in %s: %s", job_id, info.stage, info.message)
+        where = f" in {info.stage}" if info.stage else ""
+        log.warning("job %s failed%s: %s", job_id, where, info.message)
     return changed
 
 

@@ -173,3 +173,41 @@ def test_a_chord_error_with_every_part_settled_finalizes_the_job(
     st2 = client.status(job2)
     assert st2.state is JobState.failed and st2.error is not None
     assert "ConnectionError: down" in st2.error.message
+
+
+def test_a_broker_that_accepts_but_never_answers_fails_the_submit_in_seconds(
+    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A hung broker (or a firewall that swallows replies) must not hang the web request
+    that submits: the read times out (SOCKET_TIMEOUT_S) and the submit says so."""
+    import socket
+    import threading
+    import time
+
+    from worker.app import SOCKET_TIMEOUT_S
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(16)
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        while True:
+            try:
+                held.append(server.accept()[0])  # accepted, never answered
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    try:
+        monkeypatch.setenv("MESHRAG_BROKER_URL", f"redis://127.0.0.1:{server.getsockname()[1]}/0")
+        client = Client(Settings.from_env())
+        prompt = client.upload_prompt(chair_ply)
+        t0 = time.monotonic()
+        with pytest.raises(Unavailable, match="(?i)timeout"):
+            client.submit(GenerateRequest(prompt=prompt, segmenter="whole"))
+        assert time.monotonic() - t0 < 4 * SOCKET_TIMEOUT_S
+    finally:
+        server.close()
+        for conn in held:
+            conn.close()
