@@ -204,7 +204,7 @@ def test_a_broker_that_accepts_but_never_answers_fails_the_submit_in_seconds(
         client = Client(Settings.from_env())
         prompt = client.upload_prompt(chair_ply)
         t0 = time.monotonic()
-        with pytest.raises(Unavailable, match="(?i)timeout"):
+        with pytest.raises(Unavailable, match=r"(?i)timeout"):
             client.submit(GenerateRequest(prompt=prompt, segmenter="whole"))
         assert time.monotonic() - t0 < 4 * SOCKET_TIMEOUT_S
     finally:
