@@ -424,7 +424,9 @@ def request_cancel(session: Session, job_id: uuid.UUID) -> str:
         cancel_job(session, job_id)
         return JobState.canceled.value
     status = job.status
-    _update_job(session, job_id, cancel_requested=True, updated_at=utcnow())
+    # not progress: the reaper's clock (updated_at) stays, so a job whose worker is gone
+    # is still found stale, and then canceled
+    _update_job(session, job_id, cancel_requested=True, updated_at=JOBS.c.updated_at)
     return status
 
 

@@ -1061,7 +1061,10 @@ def reap(
     running), not lost, and is left alone. A requeue that fails (the broker is down) is
     reported and leaves that job as it was; the other jobs are still handled.
 
-    Returns (job id, "requeued" | "failed" | "waiting" | "error: …") per job found."""
+    A stale job that was asked to stop is canceled.
+
+    Returns (job id, "requeued" | "failed" | "canceled" | "waiting" | "error: …") per job
+    found."""
     from datetime import timedelta
 
     from storage.models import utcnow
@@ -1074,11 +1077,17 @@ def reap(
     out: list[tuple[uuid.UUID, str]] = []
     with rt.db.session() as s:
         stale = [
-            (j.id, j.attempts, j.stage, j.status, j.created_at) for j in repo.stale_jobs(s, cutoff)
+            (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested)
+            for j in repo.stale_jobs(s, cutoff)
         ]
     depths: dict[str, int | BaseException] = {}
-    for job_id, attempts, stage, status, created in stale:
+    for job_id, attempts, stage, status, created, cancel_requested in stale:
         queued = status == JobState.queued.value
+        if cancel_requested:  # asked to stop, and nothing runs it: stopped
+            with rt.db.session() as s:
+                if repo.cancel_job(s, job_id):
+                    out.append((job_id, "canceled"))
+            continue
         if waiting is not None:
             queue = waits_on(status, stage)
             if queue not in depths:

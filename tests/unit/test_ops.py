@@ -172,6 +172,23 @@ def test_the_reaper_leaves_a_backlog_alone_and_reports_a_refused_requeue(
     assert _state(rt, planned).status == "running"
 
 
+def test_a_cancel_of_a_job_whose_worker_is_gone_is_finished_by_the_reaper(
+    rt: Runtime, chair_ply: Path
+) -> None:
+    """Cancel asks the worker to stop; with the worker gone nobody would. The request is
+    not progress (the job's clock keeps running) and the reaper then cancels the job."""
+    job_id = _job(rt, chair_ply)
+    assert service.plan(rt, job_id) == [0]
+    old = utcnow() - timedelta(hours=2)
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(updated_at=old))
+    assert service.cancel(rt, job_id) == "running"
+    assert _state(rt, job_id).updated_at.replace(tzinfo=None) == old.replace(tzinfo=None)
+    requeued: list[uuid.UUID] = []
+    assert service.reap(rt, 3600, requeued.append, lambda queue: 0) == [(job_id, "canceled")]
+    assert requeued == [] and _state(rt, job_id).status == "canceled"
+
+
 def test_transient_errors_are_retried_with_backoff_and_others_are_not() -> None:
     import sqlalchemy.exc
 
