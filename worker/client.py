@@ -7,15 +7,17 @@ plan task after the job row commits; in embedded mode a background thread runs t
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 
 from schemas.blobs import BlobRef
 from schemas.errors import (
@@ -38,6 +40,7 @@ from schemas.prompts import (
 from schemas.requests import EditRequest, GenerateRequest, PartOps
 from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
+from storage.blobs import BlobStoreUnavailable
 from storage.models import Asset, AssetVersion
 from worker.config import ConfigError, Settings
 from worker.pipeline.plugins import Registry
@@ -76,6 +79,27 @@ def parse_id(value: uuid.UUID | str, what: str) -> uuid.UUID:
         ) from None
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _answers(method: F) -> F:
+    """A client call whose database or blob store did not answer raises Unavailable (for a
+    web backend: 503, try again), not the driver's own error."""
+
+    @functools.wraps(method)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(*args, **kwargs)
+        except (OperationalError, InterfaceError) as exc:
+            reason = str(exc.orig) if exc.orig is not None else str(exc)
+            first = reason.strip().splitlines()[0] if reason.strip() else type(exc).__name__
+            raise Unavailable(f"the database did not answer: {first}") from exc
+        except BlobStoreUnavailable as exc:
+            raise Unavailable(str(exc)) from exc
+
+    return cast(F, call)
+
+
 class Client:
     def __init__(self, settings: Settings | None = None) -> None:
         self.rt = Runtime(settings or Settings.from_env())
@@ -89,6 +113,7 @@ class Client:
 
     # -- prompts ---------------------------------------------------------------------------
 
+    @_answers
     def upload_prompt(
         self, source: str | Path | bytes, *, filename: str | None = None, sample_points: int = 8192
     ) -> PointCloudPrompt:
@@ -108,6 +133,7 @@ class Client:
         self._validated.add((ref.key, fmt))
         return prompt.model_copy(update={"blob": ref})
 
+    @_answers
     def upload_image(
         self,
         source: str | Path | bytes,
@@ -260,6 +286,7 @@ class Client:
 
     # -- jobs ------------------------------------------------------------------------------
 
+    @_answers
     def validate(self, request: GenerateRequest | EditRequest) -> None:
         """Everything that can be checked before a job exists; raises with the problem."""
         if isinstance(request, EditRequest):
@@ -283,6 +310,7 @@ class Client:
             with self.rt.db.session() as s:
                 repo.get_asset(s, request.asset_id)
 
+    @_answers
     def submit(self, request: GenerateRequest | EditRequest, *, validate: bool = True) -> uuid.UUID:
         """Create the job (and its asset) in one transaction, then dispatch it.
 
@@ -398,6 +426,7 @@ class Client:
             task_id=task_id(job_id, "finalize" if task == "finalize" else "plan"),
         )
 
+    @_answers
     def cancel(self, job_id: uuid.UUID | str) -> JobStatus:
         """Ask a job to stop. A queued job ends CANCELED at once; a running one at its
         worker's next stage or batch; a finished one is left as it is. No version is made."""
@@ -406,6 +435,7 @@ class Client:
         cancel(self.rt, parse_id(job_id, "job"))
         return self.status(job_id)
 
+    @_answers
     def reap(
         self, stale_after_s: float | None = None, requeue: bool = True
     ) -> list[tuple[uuid.UUID, str]]:
@@ -452,6 +482,7 @@ class Client:
             except ChannelError:  # Redis drops an empty queue's list: none waiting
                 return 0
 
+    @_answers
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
         jid = parse_id(job_id, "job")
         with self.rt.db.session() as s:
@@ -479,17 +510,14 @@ class Client:
         most every 0.5 s, until ``timeout``: the job runs on, and its status is read when the
         database is back. Unavailable if it is still away at the deadline.
         """
-        from sqlalchemy.exc import InterfaceError, OperationalError
-
         deadline = time.monotonic() + timeout
         while True:
             try:
                 st = self.status(job_id)
-            except (OperationalError, InterfaceError) as exc:
+            except Unavailable as exc:
                 if time.monotonic() > deadline:
                     raise Unavailable(
-                        f"could not read job {job_id}'s status for {timeout:.0f} s: the "
-                        f"database is unavailable ({type(exc).__name__})",
+                        f"could not read job {job_id}'s status for {timeout:.0f} s: {exc.message}",
                         job_id=job_id,
                     ) from exc
                 time.sleep(max(poll, 0.5))
@@ -500,6 +528,7 @@ class Client:
                 raise TimeoutError(f"job {job_id} still {st.state} ({st.stage}) after {timeout}s")
             time.sleep(poll)
 
+    @_answers
     def result(self, job_id: uuid.UUID | str) -> JobResult:
         st = self.status(job_id)
         if st.state is not JobState.succeeded or st.result is None:
@@ -509,6 +538,7 @@ class Client:
 
     # -- assets ----------------------------------------------------------------------------
 
+    @_answers
     def asset(self, asset_id: uuid.UUID | str) -> AssetInfo:
         aid = parse_id(asset_id, "asset")
         with self.rt.db.session() as s:
@@ -521,12 +551,14 @@ class Client:
                 created_at=_utc(a.created_at),
             )
 
+    @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
         """Every version by number: parent, job, time, message, parts, faces, blobs."""
         from worker import history
 
         return history.history(self.rt, parse_id(asset_id, "asset"))
 
+    @_answers
     def import_mesh(
         self, source: str | Path | bytes, *, filename: str | None = None, name: str | None = None
     ) -> VersionInfo:
@@ -540,12 +572,14 @@ class Client:
         data, fname = self._source(source, filename, "a mesh file", None)
         return history.import_mesh(self.rt, data, fname, name)
 
+    @_answers
     def diff(self, asset_id: uuid.UUID | str, a: int, b: int) -> VersionDiff:
         """Parts of version ``b`` against version ``a``: added, removed, kept, moved."""
         from worker import history
 
         return history.diff(self.rt, parse_id(asset_id, "asset"), a, b)
 
+    @_answers
     def revert(
         self, asset_id: uuid.UUID | str, version: int, message: str | None = None
     ) -> VersionInfo:
@@ -554,12 +588,14 @@ class Client:
 
         return history.revert(self.rt, parse_id(asset_id, "asset"), version, message)
 
+    @_answers
     def manifest(self, asset_id: uuid.UUID | str, version: int | None = None) -> VersionManifest:
         with self.rt.db.session() as s:
             v = repo.get_version(s, parse_id(asset_id, "asset"), version)
             key = v.manifest_key
         return VersionManifest.model_validate_json(self.rt.blobs.get(key))
 
+    @_answers
     def export(
         self,
         asset_id: uuid.UUID | str,

@@ -313,8 +313,10 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
         assert isinstance(answer, JobStatus)
         return answer
 
-    monkeypatch.setattr(client, "status", status)
+    from worker.client import _answers
+
+    monkeypatch.setattr(client, "status", _answers(status))  # as the real one is wrapped
     assert client.wait(job, timeout=30, poll=0.01) == done
     answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
-    with pytest.raises(Unavailable, match="database is unavailable"):
+    with pytest.raises(Unavailable, match="status for 1 s: the database did not answer: gone"):
         client.wait(job, timeout=0.6, poll=0.01)
