@@ -16,7 +16,9 @@ class BlobRef(BaseModel):
 
     key: str = Field(
         description="sha256 hex digest of the content",
-        json_schema_extra={"pattern": _SHA256.pattern},  # checked by the validator below
+        # what the validator below checks; the lengths pin the end for regex engines whose
+        # $ also matches before a final newline (Python's)
+        json_schema_extra={"pattern": _SHA256.pattern, "minLength": 64, "maxLength": 64},
     )
     size: int = Field(ge=0, description="content length in bytes")
     media_type: str = Field(default="application/octet-stream")
@@ -24,7 +26,7 @@ class BlobRef(BaseModel):
     @field_validator("key")
     @classmethod
     def _key_is_sha256(cls, v: str) -> str:
-        if not _SHA256.match(v):
+        if not _SHA256.fullmatch(v):  # match's $ would take a trailing newline
             raise ValueError(
                 f"blob key must be a 64-character lowercase sha256 hex digest, got {v!r}"
             )

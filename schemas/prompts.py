@@ -76,13 +76,6 @@ def all_given(properties: dict[str, Any]) -> dict[str, Any]:
 class ImageViewRef(BaseModel):
     """One view of an image prompt: the stored image and where it was seen from."""
 
-    blob: BlobRef
-    view: ViewLabel | None = Field(
-        default=None, description="named view; 'unknown' when neither it nor a camera is known"
-    )
-    camera: CameraSpec | None = None
-    filename: str | None = Field(default=None, max_length=255)
-
     # the validators' rules, for the JSON Schema (other languages): not both view and camera
     model_config = ConfigDict(
         extra="forbid",
@@ -90,6 +83,13 @@ class ImageViewRef(BaseModel):
             "not": all_given({"view": {"type": "string"}, "camera": {"type": "object"}})
         },
     )
+
+    blob: BlobRef
+    view: ViewLabel | None = Field(
+        default=None, description="named view; 'unknown' when neither it nor a camera is known"
+    )
+    camera: CameraSpec | None = None
+    filename: str | None = Field(default=None, max_length=255)
 
     @model_validator(mode="after")
     def _label_or_camera(self) -> ImageViewRef:
@@ -141,4 +141,11 @@ class TextPrompt(BaseModel):
         return text
 
 
-Prompt = Annotated[PointCloudPrompt | ImagePrompt | TextPrompt, Field(discriminator="kind")]
+#: a union told apart by ``kind``: the tag is required (each member's default would
+#: leave it optional in the JSON Schema; pydantic needs it to choose the member)
+TAG_REQUIRED: dict[str, Any] = {"required": ["kind"]}
+
+Prompt = Annotated[
+    PointCloudPrompt | ImagePrompt | TextPrompt,
+    Field(discriminator="kind", json_schema_extra=TAG_REQUIRED),
+]

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-from schemas.prompts import ImagePrompt, PointCloudPrompt, Prompt, all_given
+from schemas.prompts import TAG_REQUIRED, ImagePrompt, PointCloudPrompt, Prompt, all_given
 
 #: The default pipeline: convex decomposition, then per part the hull when it is nearly
 #: convex and the shrink-wrapped hull otherwise (see ``worker/pipeline/generate``).
@@ -151,7 +151,10 @@ class PartOps(BaseModel):
         return self
 
 
-Guidance = Annotated[ImagePrompt | PointCloudPrompt | PartOps, Field(discriminator="kind")]
+Guidance = Annotated[
+    ImagePrompt | PointCloudPrompt | PartOps,
+    Field(discriminator="kind", json_schema_extra=TAG_REQUIRED),
+]
 
 
 class EditRequest(BaseModel):

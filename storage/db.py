@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event, exc, text
+from sqlalchemy import Engine, create_engine, event, exc, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS = Path(__file__).parent / "migrations"
@@ -87,7 +87,8 @@ def _sqlite_file_lock(url: str) -> Iterator[None]:
     ``flock``): processes opening a new database at once (a web server's workers) migrate
     it one after the other, and the later ones find it at head. Otherwise a no-op; on
     PostgreSQL an advisory lock does the same."""
-    path = url.split("///", 1)[-1] if url.startswith("sqlite") else ""
+    parsed = make_url(url)
+    path = (parsed.database or "") if parsed.get_backend_name() == "sqlite" else ""
     try:
         import fcntl
     except ImportError:  # not POSIX: SQLite's own locking is all there is

@@ -509,7 +509,9 @@ def touch_job(session: Session, job_id: uuid.UUID, *, count_attempt: bool = Fals
 def revive_undispatched(session: Session, job_id: uuid.UUID) -> bool:
     """Queue again a job that failed only because it could not be enqueued (the broker
     was down at submit: code ``unavailable``, never started). Whether it was revived; of
-    several concurrent revivals, one wins."""
+    several concurrent revivals, one wins. Its ``created_at`` becomes now: the submit that
+    counts is this one (and the reaper's grace for a job that never started runs from it).
+    """
     job = get_job(session, job_id, lock=True)
     error = job.error or {}
     if job.status != JobState.failed.value or error.get("code") != ErrorCode.unavailable.value:
@@ -525,6 +527,7 @@ def revive_undispatched(session: Session, job_id: uuid.UUID) -> bool:
             status=JobState.queued.value,
             error=None,
             finished_at=None,
+            created_at=now,
             updated_at=now,
         )
     )

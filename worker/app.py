@@ -5,13 +5,14 @@ Importing this module does not import the pipeline; tasks live in ``worker.tasks
 
 from __future__ import annotations
 
+import math
 import os
 import uuid
 
 from celery import Celery
 from kombu import Queue
 
-from worker.config import Settings
+from worker.config import ConfigError, Settings
 
 QUEUES = ("front", "gpu", "finalize")
 #: The longest a task may run; the broker's visibility timeout must stay above it, or a
@@ -29,9 +30,9 @@ def visibility_timeout_s() -> float:
     try:
         value = float(raw) if raw else float(VISIBILITY_TIMEOUT_S)
     except ValueError:
-        raise ValueError(f"MESHRAG_VISIBILITY_TIMEOUT_S must be a number, not {raw!r}") from None
-    if value <= 0:
-        raise ValueError("MESHRAG_VISIBILITY_TIMEOUT_S must be > 0")
+        raise ConfigError(f"MESHRAG_VISIBILITY_TIMEOUT_S must be a number, not {raw!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"MESHRAG_VISIBILITY_TIMEOUT_S must be a number > 0, not {raw!r}")
     return value
 
 
@@ -86,9 +87,10 @@ def make_app(settings: Settings | None = None) -> Celery:
             "socket_connect_timeout": 5,
             "socket_timeout": SOCKET_TIMEOUT_S,
         },
-        # A task's result that cannot be stored (Redis restarting) is retried, with backoff,
-        # for about two minutes: else the task counts as failed and its chord's error
-        # callback runs, though the work is done (the callback then finalizes the job).
+        # A task's result that cannot be stored (Redis restarting) is retried, with backoff
+        # (jittered, at most 5 s), for about a minute: else the task counts as failed and
+        # its chord's error callback runs, though the work is done (the callback then
+        # finalizes the job).
         result_backend_always_retry=True,
         result_backend_max_retries=30,
         result_backend_max_sleep_between_retries_ms=5000,

@@ -1089,14 +1089,23 @@ def main(argv: list[str] | None = None) -> int:
     except MeshragError as exc:
         print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
         if getattr(args, "json", False):  # a script reading stdout learns why, too
-            print(json.dumps({"error": exc.info().model_dump(mode="json")}))
+            error = exc.info().model_dump(mode="json")
+            if isinstance(exc, Unavailable) and exc.job_id is not None:
+                error["job"] = str(exc.job_id)  # the job kept for a retry with its key
+            with contextlib.suppress(BrokenPipeError):
+                print(json.dumps({"error": error}))
         # Unavailable is temporary: the same command may work later
         return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
     except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
+        from worker.client import database_away, database_reason
+
+        if not database_away(exc):  # a schema or permission problem: as itself
+            raise
         # the database is down or unreachable: temporary, and not the job's failure
-        reason = str(exc.orig) if getattr(exc, "orig", None) is not None else str(exc)
-        first = reason.strip().splitlines()[0] if reason.strip() else type(exc).__name__
-        print(f"meshrag: unavailable: the database did not answer: {first}", file=sys.stderr)
+        print(
+            f"meshrag: unavailable: the database did not answer: {database_reason(exc)}",
+            file=sys.stderr,
+        )
         return EXIT_TEMPFAIL
     except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)

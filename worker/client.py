@@ -82,18 +82,55 @@ def parse_id(value: uuid.UUID | str, what: str) -> uuid.UUID:
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _broker_away_errors() -> tuple[type[BaseException], ...]:
+    """What a broker that is down, unreachable or silent raises on publish."""
+    import kombu.exceptions
+    import redis.exceptions
+
+    return (
+        kombu.exceptions.OperationalError,
+        redis.exceptions.ConnectionError,
+        redis.exceptions.TimeoutError,
+        OSError,  # refused, reset, timed out
+    )
+
+
+def database_away(exc: BaseException) -> bool:
+    """Whether a SQLAlchemy error means the database did not answer (down, unreachable,
+    busy), which passes, rather than a schema or permission problem, which does not.
+    PostgreSQL's OperationalError is the former; SQLite's covers both, told by message."""
+    if isinstance(exc, InterfaceError):
+        return True
+    if not isinstance(exc, OperationalError):
+        return False
+    import sqlite3
+
+    if isinstance(exc.orig, sqlite3.Error):
+        text = str(exc.orig).lower()
+        return any(m in text for m in ("locked", "busy", "unable to open", "disk i/o"))
+    return True
+
+
+def database_reason(exc: BaseException) -> str:
+    """The driver's message of a SQLAlchemy error, first line only."""
+    orig = getattr(exc, "orig", None)
+    reason = (str(orig) if orig is not None else str(exc)).strip()
+    return reason.splitlines()[0] if reason else type(exc).__name__
+
+
 def _answers(method: F) -> F:
-    """A client call whose database or blob store did not answer raises Unavailable (for a
-    web backend: 503, try again), not the driver's own error."""
+    """Decorate a Client method: when its database (:func:`database_away`) or blob store
+    did not answer, it raises Unavailable (for a web backend: 503, try again) instead of
+    the driver's own error. Other errors pass as they are."""
 
     @functools.wraps(method)
     def call(*args: Any, **kwargs: Any) -> Any:
         try:
             return method(*args, **kwargs)
         except (OperationalError, InterfaceError) as exc:
-            reason = str(exc.orig) if exc.orig is not None else str(exc)
-            first = reason.strip().splitlines()[0] if reason.strip() else type(exc).__name__
-            raise Unavailable(f"the database did not answer: {first}") from exc
+            if not database_away(exc):
+                raise
+            raise Unavailable(f"the database did not answer: {database_reason(exc)}") from exc
         except BlobStoreUnavailable as exc:
             raise Unavailable(str(exc)) from exc
 
@@ -326,6 +363,8 @@ class Client:
         """
         if self.settings.embedded:
             _check_embedded_install()
+        else:
+            self._app()  # a broker configuration that cannot work: refused before a job
         base_id: uuid.UUID | None = None
         if isinstance(request, EditRequest):
             from worker.edits import check_edit
@@ -349,9 +388,15 @@ class Client:
                 self._dispatch(job_id, request.priority)
             except Exception as exc:
                 # the row committed but no worker will hear of it: say so, do not leave it
-                # queued forever; the same request and key submitted again revive it
+                # queued forever. A broker that did not answer is temporary: the same
+                # request and key submitted again revive the job. Anything else (a bad
+                # broker URL, a bug) is not, and is raised as itself.
                 message = f"could not enqueue job {job_id}: {type(exc).__name__}: {exc}"
-                fail(self.rt, job_id, ErrorInfo(code=ErrorCode.unavailable, message=message))
+                away = isinstance(exc, _broker_away_errors())
+                code = ErrorCode.unavailable if away else ErrorCode.internal
+                fail(self.rt, job_id, ErrorInfo(code=code, message=message))
+                if not away:
+                    raise
                 if request.idempotency_key is not None:
                     message += "; submit it again with the same idempotency key to retry"
                 raise Unavailable(message, job_id=job_id) from exc
@@ -401,6 +446,26 @@ class Client:
                 s.delete(new_asset)
             return job.id, created
 
+    def _app(self) -> Any:
+        """This client's Celery app, made once. A broker URL whose scheme is no transport
+        (``redsi://``) or an unusable MESHRAG_VISIBILITY_TIMEOUT_S is a ConfigError here,
+        before a job exists."""
+        if self._celery is None:
+            from kombu.transport import resolve_transport
+
+            from worker.app import make_app
+
+            scheme = (self.settings.broker_url or "").partition("://")[0]
+            try:
+                resolve_transport(scheme)
+            except (KeyError, ImportError) as exc:
+                raise ConfigError(
+                    f"MESHRAG_BROKER_URL: {scheme!r} is not a broker transport "
+                    f"({exc.args[0] if exc.args else exc})"
+                ) from None
+            self._celery = make_app(self.settings)
+        return self._celery
+
     def _dispatch(self, job_id: uuid.UUID, priority: int, task: str = "plan") -> None:
         """Send the job's first task (or, for a reaped job whose parts are all generated,
         its ``finalize``)."""
@@ -409,15 +474,13 @@ class Client:
 
             EmbeddedExecutor(self.rt).submit(job_id)
             return
-        from worker.app import TASK_FINALIZE, TASK_PLAN, make_app, task_id
+        from worker.app import TASK_FINALIZE, TASK_PLAN, task_id
 
-        if self._celery is None:
-            self._celery = make_app(self.settings)
         # Celery's Redis priority: lower number first, as in the request.
         # ignore_result: status lives in the database; a result subscription would only add
         # a round trip (and a long retry loop when Redis is down)
         name, queue = (TASK_FINALIZE, "finalize") if task == "finalize" else (TASK_PLAN, "front")
-        self._celery.send_task(
+        self._app().send_task(
             name,
             args=[str(job_id)],
             queue=queue,
@@ -457,12 +520,12 @@ class Client:
             else:
                 self._dispatch(job_id, priority)
 
-        distributed = requeue and not self.settings.embedded
+        distributed = not self.settings.embedded
         return reap(
             self.rt,
             stale_after_s,
-            again if distributed else None,
-            self.waiting if distributed else None,
+            again if requeue and distributed else None,
+            self.waiting if distributed else None,  # a backlog is not lost work, either way
         )
 
     def waiting(self, queue: str) -> int:
@@ -470,11 +533,7 @@ class Client:
         those a worker holds; 0 for a queue the broker does not know yet."""
         from amqp.exceptions import ChannelError
 
-        from worker.app import make_app
-
-        if self._celery is None:
-            self._celery = make_app(self.settings)
-        with self._celery.connection_for_write() as conn:
+        with self._app().connection_for_write() as conn:
             try:
                 return int(
                     conn.default_channel.queue_declare(queue=queue, passive=True).message_count
@@ -517,7 +576,7 @@ class Client:
             except Unavailable as exc:
                 if time.monotonic() > deadline:
                     raise Unavailable(
-                        f"could not read job {job_id}'s status for {timeout:.0f} s: {exc.message}",
+                        f"could not read job {job_id}'s status for {timeout:g} s: {exc.message}",
                         job_id=job_id,
                     ) from exc
                 time.sleep(max(poll, 0.5))

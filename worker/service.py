@@ -1037,12 +1037,15 @@ def cancel(rt: Runtime, job_id: uuid.UUID) -> str:
         return repo.request_cancel(s, job_id)
 
 
-def waits_on(status: str, stage: str | None) -> str:
+def waits_on(rt: Runtime, job_id: uuid.UUID, status: str, stage: str | None) -> str:
     """The queue a queued or running job's next message is on: ``front`` until it is
-    planned, ``gpu`` while it generates, ``finalize`` after."""
+    planned, ``gpu`` while parts are left to generate, ``finalize`` once every part is
+    generated or failed (its stage still reads generate until finalize starts)."""
     if status == JobState.queued.value or stage in (None, Stage.load, Stage.lift, Stage.segment):
         return "front"
-    return "gpu" if stage == Stage.generate else "finalize"
+    if stage == Stage.generate and resume_with(rt, job_id) == "plan":
+        return "gpu"
+    return "finalize"
 
 
 def reap(
@@ -1080,7 +1083,8 @@ def reap(
             (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested)
             for j in repo.stale_jobs(s, cutoff)
         ]
-    depths: dict[str, int | BaseException] = {}
+    depths: dict[str, int] = {}  # messages waiting per queue, asked once per reap
+    unknown: dict[str, str] = {}  # queues the broker could not count: why
     for job_id, attempts, stage, status, created, cancel_requested in stale:
         queued = status == JobState.queued.value
         if cancel_requested:  # asked to stop, and nothing runs it: stopped
@@ -1089,17 +1093,16 @@ def reap(
                     out.append((job_id, "canceled"))
             continue
         if waiting is not None:
-            queue = waits_on(status, stage)
-            if queue not in depths:
+            queue = waits_on(rt, job_id, status, stage)
+            if queue not in depths and queue not in unknown:
                 try:
                     depths[queue] = waiting(queue)
                 except Exception as exc:  # the broker is down: say so, decide nothing
-                    depths[queue] = exc
-            depth = depths[queue]
-            if isinstance(depth, BaseException):
-                out.append((job_id, f"error: {type(depth).__name__}: {depth}"))
+                    unknown[queue] = f"error: {type(exc).__name__}: {exc}"
+            if queue in unknown:
+                out.append((job_id, unknown[queue]))
                 continue
-            if depth > 0:
+            if depths[queue] > 0:
                 out.append((job_id, "waiting"))
                 continue
         created = _aware(created)

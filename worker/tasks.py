@@ -1,7 +1,8 @@
 """Thin Celery tasks: ids in, small dicts out; the work is in ``worker.service``.
 
 plan (queue ``front``) → chord(header = generate_parts per batch on ``gpu``,
-body = finalize on ``finalize``) with an error callback that marks the job failed.
+body = finalize on ``finalize``) with an error callback that marks the job failed (or,
+when every part is done and only the chord's bookkeeping failed, finalizes it).
 """
 
 from __future__ import annotations
@@ -255,10 +256,14 @@ def finalize(self: Any, job_id: str) -> dict[str, Any]:
 
 
 def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
-    """Whether the chord's failure is only its bookkeeping: the job is unfinished and every
-    part is generated or failed (a header task's result could not be stored, with Redis
-    restarting). Then finalize is sent, counted as an attempt (a finalize that keeps
-    failing ends the job at MESHRAG_MAX_ATTEMPTS, not in a loop), and True returned."""
+    """Whether the chord's failure is only its bookkeeping: a ChordError (a header task
+    failed, as far as the result backend knows) while the job is unfinished and every part
+    is generated or failed (the task's result could not be stored, Redis restarting). Then
+    finalize is sent, counted as an attempt (so a finalize that keeps failing ends the job
+    at MESHRAG_MAX_ATTEMPTS, not in a loop), and True returned. A failure of finalize
+    itself (its time limit) is not bookkeeping: False, the job fails."""
+    from celery.exceptions import ChordError
+
     from storage import repo
 
     rt = runtime()
@@ -266,14 +271,15 @@ def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
         job = repo.get_job(s, job_id)
         if JobState(job.status).finished:
             return True  # a task already ended it, with its own message
-        if job.attempts >= rt.settings.max_attempts:
+        if not isinstance(exc, ChordError) or job.attempts >= rt.settings.max_attempts:
             return False
     if service.resume_with(rt, job_id) != "finalize":
         return False
     with rt.db.session() as s:
         repo.touch_job(s, job_id, count_attempt=True)
     log.warning("chord of job %s failed (%s) with every part settled: finalizing", job_id, exc)
-    finalize.si(str(job_id)).set(task_id=task_id(job_id, "finalize")).apply_async()
+    body = finalize.si(str(job_id)).set(task_id=task_id(job_id, "finalize"))
+    body.on_error(on_chord_error.s(str(job_id))).apply_async()
     return True
 
 
@@ -281,7 +287,9 @@ def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
 def on_chord_error(
     request: Any, exc: BaseException | None = None, traceback: Any = None, job_id: str | None = None
 ) -> None:
-    """Called when a header task or the body raised: the job ends failed, with the reason."""
+    """Called when a header task or the body raised: the job ends failed, with the reason,
+    unless the work is all done and only the chord's bookkeeping failed (then finalize is
+    sent: :func:`_finalize_instead`)."""
     if job_id is None:  # called old-style with (task_id, job_id)
         job_id = exc if isinstance(exc, str) else None
         exc = None

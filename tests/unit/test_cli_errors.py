@@ -318,5 +318,5 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
     monkeypatch.setattr(client, "status", _answers(status))  # as the real one is wrapped
     assert client.wait(job, timeout=30, poll=0.01) == done
     answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
-    with pytest.raises(Unavailable, match="status for 1 s: the database did not answer: gone"):
+    with pytest.raises(Unavailable, match=r"status for 0\.6 s: the database did not answer: gone"):
         client.wait(job, timeout=0.6, poll=0.01)

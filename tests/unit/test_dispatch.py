@@ -51,10 +51,12 @@ def test_a_retry_with_the_same_key_dispatches_the_job_that_could_not_be_enqueued
 
     sent: list[uuid.UUID] = []  # the broker is back
     monkeypatch.setattr(client, "_dispatch", lambda job, priority, task="plan": sent.append(job))
+    refused_at = client.status(job_id).created_at
     assert client.submit(request) == job_id
     assert sent == [job_id]
     st = client.status(job_id)
     assert st.state is JobState.queued and st.error is None and st.finished_at is None
+    assert st.created_at > refused_at  # submitted now, as far as the reaper's grace goes
     assert client.submit(request) == job_id  # queued now: the same key sends nothing again
     assert sent == [job_id]
 
@@ -142,12 +144,18 @@ def test_a_chord_error_with_every_part_settled_finalizes_the_job(
     class Sig:
         def __init__(self, job: str) -> None:
             self.job = job
+            self.errback: object = None
 
         def set(self, task_id: str) -> Sig:
             self.task_id = task_id
             return self
 
+        def on_error(self, errback: object) -> Sig:
+            self.errback = errback
+            return self
+
         def apply_async(self) -> None:
+            assert self.errback is not None  # a later failure still fails the job
             sent.append((self.job, self.task_id))
 
     monkeypatch.setattr(tasks.finalize, "si", Sig)
@@ -156,7 +164,10 @@ def test_a_chord_error_with_every_part_settled_finalizes_the_job(
     assert service.generate_batch(client.rt, job, 0)["status"] == "done"
     before = client.status(job).attempts
 
-    tasks.on_chord_error(None, ConnectionError("result store down"), None, job_id=str(job))
+    from celery.exceptions import ChordError, TimeLimitExceeded
+
+    lost = ChordError("Dependency x raised ConnectionError('result store down')")
+    tasks.on_chord_error(None, lost, None, job_id=str(job))
     assert [j for j, _ in sent] == [str(job)] and sent[0][1].startswith(f"{job}.finalize.")
     st = client.status(job)
     assert st.state is JobState.running and st.attempts == before + 1
@@ -168,11 +179,19 @@ def test_a_chord_error_with_every_part_settled_finalizes_the_job(
     assert service.plan(client.rt, job2) == [0]
     service.generate_batch(client.rt, job2, 0)
     while client.status(job2).attempts < client.settings.max_attempts:
-        tasks.on_chord_error(None, ConnectionError("down"), None, job_id=str(job2))
-    tasks.on_chord_error(None, ConnectionError("down"), None, job_id=str(job2))
+        tasks.on_chord_error(None, ChordError("down"), None, job_id=str(job2))
+    sent.clear()
+    tasks.on_chord_error(None, ChordError("down"), None, job_id=str(job2))
     st2 = client.status(job2)
     assert st2.state is JobState.failed and st2.error is not None
-    assert "ConnectionError: down" in st2.error.message
+    assert "ChordError: down" in st2.error.message and sent == []
+
+    # finalize itself failing (its time limit) is not bookkeeping: the job fails at once
+    job3 = client._insert_job(GenerateRequest(prompt=client.upload_prompt(chair_ply), seed=2))[0]
+    assert service.plan(client.rt, job3) == [0]
+    service.generate_batch(client.rt, job3, 0)
+    tasks.on_chord_error(None, TimeLimitExceeded(3600), None, job_id=str(job3))
+    assert client.status(job3).state is JobState.failed and sent == []
 
 
 def test_a_broker_that_accepts_but_never_answers_fails_the_submit_in_seconds(
@@ -211,3 +230,59 @@ def test_a_broker_that_accepts_but_never_answers_fails_the_submit_in_seconds(
         server.close()
         for conn in held:
             conn.close()
+
+
+def test_only_a_broker_that_did_not_answer_is_unavailable(
+    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A broker URL no transport reads is refused before a job exists; a dispatch that
+    fails for another reason fails the job as internal and raises as itself: resubmitting
+    would not help, so its key does not revive it."""
+    from storage.models import Job
+    from worker.config import ConfigError
+
+    monkeypatch.setenv("MESHRAG_BROKER_URL", "redsi://127.0.0.1:6379/0")
+    client = Client(Settings.from_env())
+    prompt = client.upload_prompt(chair_ply)
+    with pytest.raises(ConfigError, match="'redsi' is not a broker transport"):
+        client.submit(GenerateRequest(prompt=prompt, segmenter="whole"))
+    with client.rt.db.session() as s:
+        assert s.query(Job).count() == 0
+
+    monkeypatch.setenv("MESHRAG_BROKER_URL", "redis://127.0.0.1:9/0")
+    client = Client(Settings.from_env())
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("a bug in publishing")
+
+    monkeypatch.setattr(client._app(), "send_task", broken)
+    request = GenerateRequest(prompt=prompt, segmenter="whole", idempotency_key="bug-1")
+    with pytest.raises(RuntimeError, match="a bug in publishing"):
+        client.submit(request)
+    with client.rt.db.session() as s:
+        (job,) = s.query(Job).all()
+        job_id = job.id
+    st = client.status(job_id)
+    assert st.state is JobState.failed and st.error is not None
+    assert st.error.code is ErrorCode.internal
+    assert client.submit(request) == job_id  # the same key: the same, failed job
+    assert client.status(job_id).state is JobState.failed
+
+
+def test_a_database_error_is_unavailable_only_when_the_database_did_not_answer() -> None:
+    import sqlite3
+
+    from sqlalchemy.exc import InterfaceError, OperationalError
+
+    from worker.client import database_away
+
+    def sqlite(message: str) -> OperationalError:
+        return OperationalError("SELECT 1", {}, sqlite3.OperationalError(message))
+
+    assert database_away(sqlite("database is locked"))
+    assert database_away(sqlite("unable to open database file"))
+    assert not database_away(sqlite("no such column: jobs.progress"))
+    assert not database_away(sqlite("attempt to write a readonly database"))
+    assert database_away(OperationalError("SELECT 1", {}, OSError("connection refused")))
+    assert database_away(InterfaceError("SELECT 1", {}, OSError("closed")))
+    assert not database_away(ValueError("not a database error"))

@@ -162,6 +162,16 @@ def test_the_reaper_leaves_a_backlog_alone_and_reports_a_refused_requeue(
     assert found[planned] == "requeued" and requeued == [planned]
     assert _state(rt, queued).updated_at.replace(tzinfo=None) == old.replace(tzinfo=None)
 
+    # every part generated, the finalize message lost: the job waits on finalize, not on
+    # a gpu queue that other jobs keep busy
+    assert service.generate_batch(rt, planned, 0)["status"] == "done"
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == planned).values(updated_at=old))
+    depth.update(gpu=5, finalize=0)
+    asked.clear()
+    assert dict(service.reap(rt, 3600, requeued.append, waiting))[planned] == "requeued"
+    assert "finalize" in asked and "gpu" not in asked
+
     def down(queue: str) -> int:
         raise ConnectionError("no broker")
 

@@ -118,6 +118,7 @@ def test_registry_builds_with_config() -> None:
         with pytest.raises(InvalidRequest, match="max_parts: Input should be a valid integer"):
             spec.parse_config({"max_parts": wrong})
     assert spec.parse_config({"max_parts": 3}) == ConvexConfig(max_parts=3)
+    assert spec.parse_config({"max_parts": 3.0}) == ConvexConfig(max_parts=3)  # JSON's 3
 
 
 def test_max_parts_is_respected(chair_cloud: PointCloud) -> None:

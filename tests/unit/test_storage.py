@@ -150,7 +150,9 @@ def test_threads_sharing_a_runtime_get_one_database_migrated_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Threads of a web server share one Client: the first uses of ``rt.db`` at once must
-    open one engine and migrate once (Python 3.12's cached_property has no lock)."""
+    open one engine and migrate once. A guard for Python 3.12+, whose cached_property has
+    no lock (it broke a fresh SQLite home there); on 3.11 cached_property still locks, so
+    this passes there with or without Runtime's own lock."""
     import threading
     import time
 
@@ -181,3 +183,8 @@ def test_threads_sharing_a_runtime_get_one_database_migrated_once(
         t.join(timeout=60)
     assert len(seen) == 8 and len({id(d) for d in seen}) == 1
     assert len(migrations) == 1
+
+
+def test_an_in_memory_sqlite_database_migrates() -> None:
+    """``sqlite://`` has no file to lock: migrating it takes no file lock (it failed so)."""
+    Database("sqlite://").migrate()

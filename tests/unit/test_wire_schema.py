@@ -47,6 +47,9 @@ GOOD: list[tuple[type[BaseModel], dict[str, Any]]] = [
 BAD: list[tuple[type[BaseModel], dict[str, Any]]] = [
     (BlobRef, {"key": "not-a-hash", "size": 1}),
     (BlobRef, {"key": KEY.upper(), "size": 1}),
+    (BlobRef, {"key": KEY + "\n", "size": 1}),
+    (GenerateRequest, {"prompt": {"text": "a chair"}}),  # the union's tag is required
+    (EditRequest, {"asset_id": ASSET, "guidance": {"remove": ["1"]}}),
     (ImagePrompt, {"views": []}),
     (ImagePrompt, {"views": [VIEW] * 9}),
     (TextPrompt, {"text": ""}),

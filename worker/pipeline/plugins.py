@@ -77,14 +77,15 @@ class PluginSpec(Generic[PluginT]):
         """The plugin's config model from ``raw``, or InvalidRequest naming each problem.
 
         A config travels as JSON in the request, so it is read as JSON, strictly: ``true``
-        is not the number 1 and ``"8"`` is not 8 (lax validation would take both). A config
-        that is not JSON (a Python caller's Path, say) is validated as given.
+        is not the number 1 and ``"8"`` is not 8 (lax validation would take both); 800.0
+        is 800, as JSON (and JSON Schema's ``integer``) has it. A config that is not JSON (a
+        Python caller's Path, say) is validated as given.
         """
         if isinstance(raw, self.config):
             return raw
         try:
             try:
-                text = json.dumps(raw or {}, allow_nan=False)
+                text = json.dumps(_whole_numbers(raw or {}), allow_nan=False)
             except (TypeError, ValueError):
                 return self.config.model_validate(raw or {})
             return self.config.model_validate_json(text, strict=True)
@@ -101,6 +102,17 @@ class PluginSpec(Generic[PluginT]):
         factory = getattr(importlib.import_module(module_name), attr)
         plugin: PluginT = factory(config)
         return plugin
+
+
+def _whole_numbers(value: Any) -> Any:
+    """``value`` with every float that is a whole number made an int (800.0 → 800)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, dict):
+        return {k: _whole_numbers(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_whole_numbers(v) for v in value]
+    return value
 
 
 class Registry(Generic[PluginT]):
