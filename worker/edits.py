@@ -3,8 +3,9 @@
 An edit job names its base version (resolved to a version id at submit) and one kind of
 guidance. Planning decides what is kept and what must be generated, and writes it on the
 job (``jobs.edit``): the alignment of the base onto the guidance, the kept parts (same
-mesh blobs and part ids, transforms composed with the alignment), and the cloud of the
-parts to generate. Generation and placement then run as for any job; ``service.finalize``
+mesh blobs, part ids and transforms: the version stays in the asset's frame), and the
+cloud of the parts to generate, brought from the guidance's frame into the asset's by the
+inverse alignment. Generation and placement then run as for any job; ``service.finalize``
 adds the kept parts back and commits the version with the base as its expected head.
 """
 
@@ -173,7 +174,9 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         alignment=alignment.tolist(),
         alignment_start=residual.alignment.start,
         alignment_residual=residual.alignment.residual,
-        kept=_compose(list(manifest.parts), alignment),
+        # the version stays in the asset's frame: kept parts where they were, the residual
+        # brought back from the guidance's frame (named views have no absolute size)
+        kept=_compose(list(manifest.parts), np.eye(4)),
         removed=[],
         regenerated=[],
         guidance_points=len(cloud),
@@ -184,8 +187,16 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         record=record, cloud=None, stage_seconds=seconds, lift_record=lift_record, blobs=refs
     )
     if residual.residual.sum() >= max(64, request.min_residual_points):
-        plan.cloud = cloud.subset(residual.residual)
+        plan.cloud = to_frame(cloud.subset(residual.residual), np.linalg.inv(alignment))
     return plan
+
+
+def to_frame(cloud: PointCloud, transform: FloatArray) -> PointCloud:
+    """``cloud`` (n points) moved by the affine ``transform`` (4, 4), normals with it."""
+    from worker.pipeline.retrieve import apply_transform, transform_normals
+
+    normals = None if cloud.normals is None else transform_normals(cloud.normals, transform)
+    return PointCloud(apply_transform(cloud.points, transform), normals)
 
 
 def _check_base_is_head(rt: Any, request: EditRequest, base_id: uuid.UUID) -> None:

@@ -157,6 +157,37 @@ def test_a_point_cloud_edit_keeps_the_base_and_generates_only_the_residual(
     assert f_score(pts, full.points, 0.03) > 0.8
 
 
+def test_guidance_in_another_frame_leaves_the_version_in_the_assets_frame(
+    client: Client,
+) -> None:
+    """Named image views are lifted into a unit frame of their own: the guidance is the
+    asset at another size and place. The base is aligned to it to find the residual, but
+    the new version stays where the asset is: kept parts keep their transforms, new parts
+    come back by the inverse alignment (such an edit shrank the whole asset before)."""
+    import trimesh
+
+    boxes = list(chair_boxes(0).values())
+    full = sample_parts([_box_mesh(lo, hi) for lo, hi in boxes], 8192, seed=0)
+    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, full))), 120)
+    assert st.state is JobState.succeeded and st.result is not None, st.error
+    aid = st.result.asset_id
+    other = PointCloud(0.5 * full.points + np.array([0.3, -0.2, 0.1]), full.normals)
+    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, other, "other.ply"))
+    est = client.wait(client.submit(edit), 120)
+    assert est.state is JobState.succeeded, est.error
+    m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
+    assert m2.edit is not None and m2.edit["alignment_start"] == "box"
+    assert np.asarray(m2.edit["alignment"])[0, 0] == pytest.approx(0.5, abs=0.05)
+    before = {p.part_id: p.transform for p in m1.parts}
+    assert set(before) <= {p.part_id for p in m2.parts}
+    assert all(p.transform == before[p.part_id] for p in m2.parts if p.part_id in before)
+    bounds = [
+        trimesh.load(client.export(aid, client.settings.home / f"v{v}.glb", version=v)).bounds
+        for v in (1, 2)
+    ]
+    np.testing.assert_allclose(bounds[1], bounds[0], atol=0.02)  # not half the size
+
+
 def test_part_operations_remove_regenerate_add(client: Client) -> None:
     st, _, _ = _half_chair(client)
     aid = st.result.asset_id  # type: ignore[attr-defined]
