@@ -187,7 +187,9 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         record=record, cloud=None, stage_seconds=seconds, lift_record=lift_record, blobs=refs
     )
     if residual.residual.sum() >= max(64, request.min_residual_points):
-        plan.cloud = to_frame(cloud.subset(residual.residual), np.linalg.inv(alignment))
+        plan.cloud = to_frame(
+            cloud.subset(residual.residual), np.linalg.inv(alignment).astype(np.float64)
+        )
     return plan
 
 
