@@ -393,6 +393,11 @@ class FsspecBlobStore:
             client_kwargs = dict(options.get("client_kwargs") or {})
             endpoint = os.environ.get(ENDPOINT_ENV)
             if endpoint and "endpoint_url" not in client_kwargs:
+                where = urlsplit(endpoint)
+                if where.scheme not in ("http", "https") or not where.netloc:
+                    raise ValueError(
+                        f"{ENDPOINT_ENV} must look like http://host:port, got {endpoint!r}"
+                    )
                 client_kwargs["endpoint_url"] = endpoint
             if client_kwargs:
                 options["client_kwargs"] = client_kwargs

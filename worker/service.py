@@ -31,7 +31,7 @@ from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
-from worker.config import Settings
+from worker.config import ConfigError, Settings
 from worker.pipeline.types import IntArray, PointCloud
 
 log = logging.getLogger("meshrag.service")
@@ -74,7 +74,12 @@ class Runtime:
         with self._opening:
             if "blobs" in self.__dict__:
                 return cast(BlobStore, self.__dict__["blobs"])
-            store = blob_store_from_url(self.settings.blob_url)
+            try:
+                store = blob_store_from_url(self.settings.blob_url)
+            except ValueError as exc:  # a malformed URL or endpoint: the operator's to fix
+                raise ConfigError(
+                    f"MESHRAG_BLOB_URL / MESHRAG_S3_ENDPOINT_URL cannot be used: {exc}"
+                ) from exc
             self.__dict__["blobs"] = store
             return store
 

@@ -320,3 +320,27 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
     answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
     with pytest.raises(Unavailable, match=r"status for 0\.6 s: the database did not answer: gone"):
         client.wait(job, timeout=0.6, poll=0.01)
+
+
+@pytest.mark.parametrize(
+    "env, needle",
+    [
+        ({"MESHRAG_BLOB_URL": "s3:///prefix"}, "s3 blob store URL has no bucket"),
+        ({"MESHRAG_BLOB_URL": "gs://bucket/p"}, "unsupported blob store URL 'gs://bucket/p'"),
+        (
+            {"MESHRAG_BLOB_URL": "s3://bucket/p", "MESHRAG_S3_ENDPOINT_URL": "127.0.0.1:5077"},
+            "MESHRAG_S3_ENDPOINT_URL must look like http://host:port",
+        ),
+    ],
+)
+def test_an_unusable_blob_store_url_is_a_configuration_error(
+    home: Path,
+    cloud: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    env: dict[str, str],
+    needle: str,
+) -> None:
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    _fails(capsys, ["generate", str(cloud), "--quiet"], "configuration: ", needle)
