@@ -407,12 +407,19 @@ def cmd_health(args: argparse.Namespace) -> int:
 
 
 def cmd_metrics(args: argparse.Namespace) -> int:
-    from worker.ops import metrics_text, serve_metrics
+    from worker.ops import metrics_server, metrics_text
 
     rt = _client(Settings.from_env()).rt
-    if args.serve:
-        print(f"serving Prometheus metrics on :{args.serve}/metrics", file=sys.stderr)
-        serve_metrics(rt, args.serve)
+    if args.serve is not None:
+        if not 0 <= args.serve <= 65535:
+            raise InvalidRequest(f"--serve {args.serve}: a port is 0 to 65535 (0: any free one)")
+        try:
+            server = metrics_server(rt, args.serve)
+        except OSError as exc:
+            raise InvalidRequest(f"--serve {args.serve}: cannot listen there: {exc}") from None
+        port = server.server_address[1]
+        print(f"serving Prometheus metrics on :{port}/metrics", file=sys.stderr)
+        server.serve_forever()
         return 0
     sys.stdout.write(metrics_text(rt))
     return 0

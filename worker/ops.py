@@ -3,14 +3,17 @@
 ``health`` answers "can this deployment take jobs?": the database answers, the blob store
 takes and returns a blob, and in distributed mode the broker answers and a worker serves
 each queue. ``metrics_text`` is the Prometheus text format: jobs by state, queue depth per
-queue, and per-stage compute seconds of the jobs finished in the last hour.
+queue, and per-stage mean compute seconds of the jobs finished in the last hour.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from typing import Any
+
+log = logging.getLogger("meshrag.ops")
 
 QUEUES = ("front", "gpu", "finalize")
 # Celery's Redis transport keeps one list per priority step: "gpu", "gpu\x06\x163", …
@@ -109,46 +112,76 @@ def metrics_text(rt: Any, window_s: float = 3600.0) -> str:
         for stage, seconds in (stages or {}).items():
             sums[stage] = sums.get(stage, 0.0) + float(seconds)
             counts_per_stage[stage] = counts_per_stage.get(stage, 0) + 1
+    # Over a sliding window, so gauges (they fall as jobs age out of it), not a summary,
+    # whose _sum and _count Prometheus takes for counters that never fall.
     lines += [
-        "# HELP meshrag_stage_seconds Compute seconds per stage, jobs finished in the last "
-        f"{window_s:.0f} s.",
-        "# TYPE meshrag_stage_seconds summary",
+        "# HELP meshrag_stage_seconds_mean Mean compute seconds per stage, over the jobs that "
+        f"ran it and succeeded in the last {window_s:.0f} s.",
+        "# TYPE meshrag_stage_seconds_mean gauge",
     ]
     for stage, total in sorted(sums.items()):
-        lines.append(f'meshrag_stage_seconds_sum{{stage="{stage}"}} {total:.6f}')
-        lines.append(f'meshrag_stage_seconds_count{{stage="{stage}"}} {counts_per_stage[stage]}')
+        mean = total / counts_per_stage[stage]
+        lines.append(f'meshrag_stage_seconds_mean{{stage="{stage}"}} {mean:.6f}')
+    lines += [
+        "# HELP meshrag_stage_jobs Jobs that ran the stage and succeeded in the last "
+        f"{window_s:.0f} s.",
+        "# TYPE meshrag_stage_jobs gauge",
+    ]
+    for stage in sorted(sums):
+        lines.append(f'meshrag_stage_jobs{{stage="{stage}"}} {counts_per_stage[stage]}')
     if not rt.settings.embedded:
         lines += [
             "# HELP meshrag_queue_depth Messages waiting per queue.",
             "# TYPE meshrag_queue_depth gauge",
         ]
         try:
-            for q, n in queue_depths(rt.settings.broker_url).items():
-                lines.append(f'meshrag_queue_depth{{queue="{q}"}} {n}')
+            depths = queue_depths(rt.settings.broker_url)
         except Exception:  # the broker is down: say so as a metric, not as an error page
-            lines.append("meshrag_broker_up 0")
-        else:
-            lines.append("meshrag_broker_up 1")
+            depths = None
+        for q, n in (depths or {}).items():
+            lines.append(f'meshrag_queue_depth{{queue="{q}"}} {n}')
+        lines += [
+            "# HELP meshrag_broker_up Whether the broker answered (1) or not (0).",
+            "# TYPE meshrag_broker_up gauge",
+            f"meshrag_broker_up {0 if depths is None else 1}",
+        ]
     return "\n".join(lines) + "\n"
 
 
-def serve_metrics(rt: Any, port: int, host: str = "0.0.0.0") -> None:  # pragma: no cover - loop
-    """Serve ``/metrics`` until interrupted (stdlib HTTP server, one thread)."""
-    from http.server import BaseHTTPRequestHandler, HTTPServer
+def metrics_server(rt: Any, port: int, host: str = "0.0.0.0") -> Any:
+    """An HTTP server for ``/metrics`` (any query string, GET or HEAD), one thread per
+    scrape; bound, not yet serving (``serve_forever``). A database that does not answer
+    is a 503 naming it (the scrape fails visibly), not a dropped connection. Port 0 takes
+    a free port (``server_address`` says which); OSError when the port is taken."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+    from urllib.parse import urlsplit
 
     class Handler(BaseHTTPRequestHandler):
-        def do_GET(self) -> None:
-            if self.path.rstrip("/") not in ("", "/metrics"):
+        def _answer(self, with_body: bool) -> None:
+            if urlsplit(self.path).path.rstrip("/") not in ("", "/metrics"):
                 self.send_error(404)
                 return
-            body = metrics_text(rt).encode()
-            self.send_response(200)
+            try:
+                body, status = metrics_text(rt).encode(), 200
+            except Exception as exc:
+                log.warning("metrics: %s: %s", type(exc).__name__, exc)
+                body, status = f"metrics unavailable: {type(exc).__name__}\n".encode(), 503
+            self.send_response(status)
             self.send_header("Content-Type", "text/plain; version=0.0.4")
             self.send_header("Content-Length", str(len(body)))
             self.end_headers()
-            self.wfile.write(body)
+            if with_body:
+                self.wfile.write(body)
+
+        def do_GET(self) -> None:
+            self._answer(with_body=True)
+
+        def do_HEAD(self) -> None:
+            self._answer(with_body=False)
 
         def log_message(self, *args: Any) -> None:
             return
 
-    HTTPServer((host, port), Handler).serve_forever()
+    server = ThreadingHTTPServer((host, port), Handler)
+    server.daemon_threads = True
+    return server

@@ -241,17 +241,97 @@ def test_health_and_metrics_embedded(settings: Settings, chair_ply: Path) -> Non
     assert report["ok"] and [c["name"] for c in report["checks"]] == ["database", "blobs"]
     text = metrics_text(client.rt)
     assert 'meshrag_jobs{state="succeeded"} 1' in text
-    assert 'meshrag_stage_seconds_count{stage="generate"} 1' in text
+    assert 'meshrag_stage_jobs{stage="generate"} 1' in text
+    assert 'meshrag_stage_seconds_mean{stage="generate"} ' in text
     # a stage's count is the jobs that ran it: only the text job lifted
     text_job = client.submit(
         GenerateRequest(prompt=client.text_prompt("a chair"), segmenter="whole")
     )
     assert client.wait(text_job, 60).state is JobState.succeeded
     text = metrics_text(client.rt)
-    assert 'meshrag_stage_seconds_count{stage="generate"} 2' in text
-    assert 'meshrag_stage_seconds_count{stage="lift"} 1' in text
+    assert 'meshrag_stage_jobs{stage="generate"} 2' in text
+    assert 'meshrag_stage_jobs{stage="lift"} 1' in text
     broken = Runtime(
         dataclasses.replace(settings, database_url="postgresql+psycopg://nobody@127.0.0.1:1/none")
     )
     bad = health(broken)
     assert not bad["ok"] and not bad["checks"][0]["ok"]
+
+
+def test_every_metric_is_declared_and_the_server_answers_scrapes(
+    settings: Settings, chair_ply: Path
+) -> None:
+    """Each sample's family has HELP and TYPE; the server takes a query string and HEAD,
+    and a database that does not answer is a 503, not a dropped connection."""
+    import re
+    import threading
+    import urllib.error
+    import urllib.request
+
+    from worker.ops import metrics_server, metrics_text
+
+    client = Client(settings)
+    st = client.wait(
+        client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply), segmenter="whole")),
+        60,
+    )
+    assert st.state is JobState.succeeded
+    text = metrics_text(client.rt)
+    declared = set(re.findall(r"^# TYPE (\S+) (gauge|counter)$", text, re.M))
+    helped = set(re.findall(r"^# HELP (\S+) ", text, re.M))
+    families = {n for n, _ in declared}
+    samples = {m.split("{")[0].split()[0] for m in text.splitlines() if not m.startswith("#")}
+    assert samples and samples <= families <= helped
+
+    def serve(rt: Runtime) -> tuple[str, object]:
+        server = metrics_server(rt, 0, host="127.0.0.1")
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        return f"http://127.0.0.1:{server.server_address[1]}", server
+
+    base, server = serve(client.rt)
+    try:
+        with urllib.request.urlopen(f"{base}/metrics?job=meshrag", timeout=10) as r:
+            assert r.status == 200 and b"meshrag_jobs" in r.read()
+        head = urllib.request.Request(f"{base}/metrics", method="HEAD")
+        with urllib.request.urlopen(head, timeout=10) as r:
+            assert r.status == 200 and r.read() == b""
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            urllib.request.urlopen(f"{base}/other", timeout=10)
+    finally:
+        server.shutdown()  # type: ignore[attr-defined]
+    broken = Runtime(
+        dataclasses.replace(settings, database_url="postgresql+psycopg://nobody@127.0.0.1:1/none")
+    )
+    base, server = serve(broken)
+    try:
+        with pytest.raises(urllib.error.HTTPError, match="503"):
+            urllib.request.urlopen(f"{base}/metrics", timeout=30)
+    finally:
+        server.shutdown()  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("port, needle", [(70000, "a port is 0 to 65535"), (-1, "a port is")])
+def test_metrics_serve_refuses_a_port_out_of_range(
+    settings: Settings, capsys: pytest.CaptureFixture[str], port: int, needle: str
+) -> None:
+    from worker.cli import main
+
+    assert main(["metrics", "--serve", str(port)]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_metrics_serve_refuses_a_port_in_use(
+    settings: Settings, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import socket
+
+    from worker.cli import main
+
+    taken = socket.socket()
+    taken.bind(("0.0.0.0", 0))
+    taken.listen(1)
+    try:
+        assert main(["metrics", "--serve", str(taken.getsockname()[1])]) == 2
+        assert "cannot listen there" in capsys.readouterr().err
+    finally:
+        taken.close()
