@@ -25,6 +25,8 @@ from worker.config import ConfigError, Settings
 STAGES = [s.value for s in Stage]
 #: exit code of a command that met an unreachable service (sysexits' EX_TEMPFAIL): retry it
 EXIT_TEMPFAIL = 75
+#: the largest image `render` and `eval-edit` draw (a side, pixels): what image prompts take
+MAX_RENDER_PX = 8192
 
 
 def _client(settings: Settings) -> Any:
@@ -639,6 +641,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"meshrag: no meshes in {folder}", file=sys.stderr)
         return 2
     sizes = _sweep_sizes(args.sweep)  # a bad --sweep is refused before the evaluation
+    if not 0.0 <= args.prune <= 100.0:  # what a request takes (schemas.requests.Prune)
+        raise InvalidRequest(f"--prune {args.prune}: it is 0 to 100 point spacings")
     from worker.pipeline.generate import GENERATORS
     from worker.pipeline.segment import SEGMENTERS
 
@@ -866,6 +870,33 @@ def _job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON line")
 
 
+def _bounded(kind: type, lo: float, hi: float | None = None) -> Callable[[str], Any]:
+    """An argparse type: a ``kind`` (int or float) from ``lo`` to ``hi`` (None: no upper
+    bound), finite; anything else is a usage error (exit 2) naming the range."""
+    import math
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
+        if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
+            span = f"{lo} to {hi}" if hi is not None else f"at least {lo}"
+            raise argparse.ArgumentTypeError(f"{text} is out of range ({span})")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+def _writable(text: str) -> str:
+    """An argparse type: an output file whose folder exists (checked before the work)."""
+    folder = Path(text).expanduser().parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: the folder {folder} does not exist")
+    return text
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="meshrag", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -1009,16 +1040,23 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="score the method (and the generator alone) on meshes")
     p.add_argument("folder", help="a folder of meshes (obj, ply, stl, off, glb)")
-    p.add_argument("--json", help="write every number, per object, here")
-    p.add_argument("--markdown", help="write the tables here (they are printed too)")
-    p.add_argument("--plot", help="write the batch-size sweep as a PNG here")
+    p.add_argument("--json", type=_writable, help="write every number, per object, here")
+    p.add_argument(
+        "--markdown", type=_writable, help="write the tables here (they are printed too)"
+    )
+    p.add_argument("--plot", type=_writable, help="write the batch-size sweep as a PNG here")
     p.add_argument("--labels", help="part-label PLYs (default: FOLDER/../part-labels)")
-    p.add_argument("--points", type=int, default=8192)
-    p.add_argument("--samples", type=int, default=30_000, help="surface samples per metric")
+    p.add_argument("--points", type=_bounded(int, 64, 1_000_000), default=8192)
+    p.add_argument(
+        "--samples",
+        type=_bounded(int, 100, 10_000_000),
+        default=30_000,
+        help="surface samples per metric",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=_bounded(int, 1, 64), default=8)
     _prune_option(p)
     p.add_argument("--segmenter-config", help="JSON, e.g. '{\"max_parts\": 32}'")
     p.add_argument("--generator-config", help="JSON, e.g. '{\"face_budget\": 400}'")
@@ -1029,7 +1067,9 @@ def parser() -> argparse.ArgumentParser:
         default=8,
         help="time the sweep on the parts of the first N objects (0: all; 5 sizes × 3 rounds)",
     )
-    p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
+    p.add_argument(
+        "--limit", type=_bounded(int, 0), default=0, help="only the first N meshes (0: all)"
+    )
     p.add_argument(
         "--no-lift", action="store_true", help="skip scoring the image lift (three views, one)"
     )
@@ -1040,12 +1080,24 @@ def parser() -> argparse.ArgumentParser:
         "eval-edit", help="score editing a partial version against generating from scratch"
     )
     p.add_argument("folder", help="a folder of meshes (obj, ply, stl, off, glb)")
-    p.add_argument("--json", help="write every number, per object, here")
-    p.add_argument("--markdown", help="write the table here (it is printed too)")
-    p.add_argument("--limit", type=int, default=0, help="only the first N meshes")
+    p.add_argument("--json", type=_writable, help="write every number, per object, here")
+    p.add_argument("--markdown", type=_writable, help="write the table here (it is printed too)")
+    p.add_argument(
+        "--limit", type=_bounded(int, 0), default=0, help="only the first N meshes (0: all)"
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=256, help="view width and height in pixels")
-    p.add_argument("--samples", type=int, default=30_000, help="surface samples per metric")
+    p.add_argument(
+        "--size",
+        type=_bounded(int, 16, MAX_RENDER_PX),
+        default=256,
+        help="view width and height in pixels",
+    )
+    p.add_argument(
+        "--samples",
+        type=_bounded(int, 100, 10_000_000),
+        default=30_000,
+        help="surface samples per metric",
+    )
     p.add_argument("--home", help="keep the assets in this MESHRAG_HOME (default: a temporary one)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval_edit)
@@ -1059,13 +1111,18 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--azimuth",
-        type=float,
+        type=_bounded(float, -360.0, 360.0),
         help="a view at these angles (degrees), with --elevation: added to the --view ones; "
         "without --view it replaces the default views",
     )
-    p.add_argument("--elevation", type=float, help="degrees (see --azimuth)")
+    p.add_argument("--elevation", type=_bounded(float, -90.0, 90.0), help="degrees (see --azimuth)")
     p.add_argument("--mode", default="shaded", choices=["shaded", "silhouette", "depth"])
-    p.add_argument("--size", type=int, default=512, help="image width and height in pixels")
+    p.add_argument(
+        "--size",
+        type=_bounded(int, 16, MAX_RENDER_PX),
+        default=512,
+        help="image width and height in pixels",
+    )
     p.add_argument("--projection", default="orthographic", choices=["orthographic", "perspective"])
     p.add_argument(
         "--out", help="the PNG for one view, else a folder or a prefix (default: ./STEM-VIEW.png)"

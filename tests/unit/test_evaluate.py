@@ -124,3 +124,34 @@ def test_eval_refuses_bad_options_before_running(
     trimesh.Trimesh(m.vertices, m.faces, process=False).export(tmp_path / "t.obj")
     assert main(["eval", str(tmp_path), "--quiet", "--sweep", "", *args]) == 2
     assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["eval", "--points", "0"], "--points: 0 is out of range (64 to 1000000)"),
+        (["eval", "--samples", "0"], "--samples: 0 is out of range"),
+        (["eval", "--batch-size", "-3"], "--batch-size: -3 is out of range (1 to 64)"),
+        (["eval", "--limit", "-1"], "--limit: -1 is out of range (at least 0)"),
+        (["eval", "--markdown", "/nonexistent/dir/x.md"], "the folder /nonexistent/dir does"),
+        (["eval-edit", "--samples", "0"], "--samples: 0 is out of range"),
+        (["eval-edit", "--size", "100000"], "--size: 100000 is out of range (16 to 8192)"),
+    ],
+)
+def test_eval_options_out_of_range_are_usage_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
+) -> None:
+    """Refused before any work (they ran, and printed tables of NaN, or failed at the end)."""
+    with pytest.raises(SystemExit) as stop:
+        main([argv[0], str(tmp_path), *argv[1:]])
+    assert stop.value.code == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_eval_prune_out_of_range_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    m = table(0)
+    trimesh.Trimesh(m.vertices, m.faces, process=False).export(tmp_path / "t.obj")
+    assert main(["eval", str(tmp_path), "--quiet", "--sweep", "", "--prune", "-1"]) == 2
+    assert "--prune -1.0: it is 0 to 100" in capsys.readouterr().err

@@ -296,3 +296,20 @@ def test_cli_render_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixt
     err = capsys.readouterr().err
     assert "cannot read" in err and err.count("\n") == 1
     assert not list(tmp_path.glob("*.png"))
+
+
+@pytest.mark.parametrize(
+    ("option", "needle"),
+    [
+        (["--size", "100000"], "--size: 100000 is out of range (16 to 8192)"),
+        (["--azimuth", "nan"], "--azimuth: nan is out of range"),
+        (["--elevation", "95"], "--elevation: 95 is out of range"),
+    ],
+)
+def test_render_options_out_of_range_are_usage_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], option: list[str], needle: str
+) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["render", str(tmp_path / "any.obj"), *option])
+    assert stop.value.code == 2
+    assert needle in capsys.readouterr().err
