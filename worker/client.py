@@ -730,11 +730,24 @@ def export_format(out: Path, fmt: str | None = None) -> str:
 
 
 def _convert_glb(glb: bytes, fmt: str) -> bytes:
+    """A version's GLB as OBJ (one ``o`` object per part node, ``part_000``, … in order,
+    placed) or PLY (one mesh: the format has no objects)."""
     import io
 
     import trimesh
 
     scene: Any = trimesh.load(io.BytesIO(glb), file_type="glb")
-    mesh = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
-    data = mesh.export(file_type=fmt)
+    if fmt == "obj":
+        placed = trimesh.Scene()
+        for node in sorted(scene.graph.nodes_geometry):
+            transform, geometry = scene.graph[node]
+            part = scene.geometry[geometry].copy()
+            part.apply_transform(transform)
+            placed.add_geometry(part, node_name=node, geom_name=node)
+        data = placed.export(file_type="obj")
+    else:
+        mesh = (
+            scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
+        )
+        data = mesh.export(file_type=fmt)
     return data if isinstance(data, bytes) else str(data).encode()

@@ -64,6 +64,11 @@ def test_chair_becomes_version_1_then_2_with_parent(
 
     out = client.export(r1.asset_id, tmp_path / "v1.obj", version=1)
     assert trimesh.load(out, force="mesh").faces.shape[0] == r1.faces
+    # one OBJ object per part, in part order, placed as the GLB places them
+    objects = [line.split()[1] for line in out.read_text().splitlines() if line[:2] == "o "]
+    assert objects == [f"part_{i:03d}" for i in range(r1.parts)]
+    glb = trimesh.load(client.export(r1.asset_id, tmp_path / "v1.glb", version=1))
+    np.testing.assert_allclose(trimesh.load(out, force="mesh").bounds, glb.bounds, atol=1e-5)
 
 
 def test_a_mesh_prompt_is_sampled(client: Client, chair_obj: Path) -> None:
