@@ -72,6 +72,11 @@ class BlobStoreUnavailable(ConnectionError):
     throttling or 5xx answer): a transient error, which tasks retry with backoff."""
 
 
+class BlobStoreMissing(MeshragError):
+    """The blob store's bucket does not exist: a deployment to fix, not a missing blob
+    (NotFound) and not transient; the message names the bucket."""
+
+
 class BlobStoreDenied(MeshragError):
     """The blob store refused us: no credentials, or credentials it does not accept. Not
     transient (retrying does not help): the message names the store and what to set."""
@@ -445,8 +450,14 @@ class FsspecBlobStore:
         """Turn the backend's "cannot reach the store" errors into BlobStoreUnavailable."""
         try:
             yield
-        except FileNotFoundError:
-            raise
+        except FileNotFoundError as exc:
+            if any(_s3_code(err) == "NoSuchBucket" for err in _causes(exc)):
+                bucket = urlsplit(self.url).netloc
+                raise BlobStoreMissing(
+                    f"blob store {self.url}: the bucket {bucket!r} does not exist ({what} "
+                    f"{key}); create it, or point MESHRAG_BLOB_URL at one that does"
+                ) from exc
+            raise  # a missing object: the caller's NotFound
         except Exception as exc:
             if _unreachable(exc):
                 raise BlobStoreUnavailable(

@@ -479,3 +479,20 @@ def test_s3_credential_errors_are_named_not_retried(monkeypatch: pytest.MonkeyPa
     assert not isinstance(info.value, transient_errors())
     with pytest.raises(BlobStoreDenied, match="InvalidAccessKeyId"):
         store.exists("0" * 64)
+
+
+def test_a_missing_bucket_is_named_not_a_missing_blob(s3_env: str, s3_client: Any) -> None:
+    """s3fs says FileNotFoundError for a bucket that does not exist as for a key: the
+    store tells them apart (a web backend answered 404 "blob not found", or a bare
+    FileNotFoundError on upload)."""
+    from storage.blobs import BlobStoreMissing
+    from worker.tasks import transient_errors
+
+    store = blob_store_from_url("s3://no-such-bucket-meshrag/p")
+    with pytest.raises(BlobStoreMissing, match="the bucket 'no-such-bucket-meshrag' does not"):
+        store.put(b"data")
+    with pytest.raises(BlobStoreMissing, match="point MESHRAG_BLOB_URL at one") as info:
+        store.get("0" * 64)
+    assert not isinstance(info.value, transient_errors())
+    with pytest.raises(NotFound, match="not found in s3://"):  # a missing key stays NotFound
+        blob_store_from_url(f"s3://{BUCKET}/p").get("0" * 64)
