@@ -351,7 +351,24 @@ def test_views_that_show_nothing_or_do_not_meet_are_refused() -> None:
         ImageView(left_only, Camera.view("front", 64, ortho_scale=None), "front"),
         ImageView(right_only, Camera.view("top", 64, ortho_scale=None), "top"),
     ]
-    with pytest.raises(ValueError, match="do not intersect"):
+    with pytest.raises(ValueError, match="do not intersect") as same_size:
+        lifter.lift_images(views, 0)
+    assert "pixels" not in str(same_size.value)  # one size: no hint about sizes
+
+
+def test_views_of_different_sizes_that_do_not_meet_say_why() -> None:
+    """Views without explicit scales share one pixel size: drawn at different sizes, they
+    read as different objects and may not meet; the refusal says why."""
+    front = np.zeros((512, 512, 4), np.uint8)
+    front[:, :100] = 255  # the object at the front view's far left
+    top = np.zeros((64, 64, 4), np.uint8)
+    top[:, -20:] = 255  # right of centre, in a view an eighth as wide at one pixel size
+    views = [
+        ImageView(front, Camera.view("front", 512, ortho_scale=None), "front"),
+        ImageView(top, Camera.view("top", 64, ortho_scale=None), "top"),
+    ]
+    lifter = VisualHullLifter(VisualHullConfig())
+    with pytest.raises(ValueError, match=r"the views are 64×64, 512×512 pixels: .*resize them"):
         lifter.lift_images(views, 0)
 
 

@@ -240,6 +240,22 @@ def inflate(
     return out, (tuple(float(c) for c in centre), scale)  # type: ignore[return-value]
 
 
+def _size_hint(views: list[ImageView]) -> str:
+    """Why carving may have failed when named views differ in size: they share one pixel
+    scale (a pixel is as wide in each), so the same object drawn at 512 and at 256 pixels
+    reads as two sizes."""
+    shared = [v for v in views if v.camera.projection == "orthographic"]
+    shared = [v for v in shared if v.camera.ortho_scale is None]
+    sizes = sorted({(v.camera.width, v.camera.height) for v in shared})
+    if len(sizes) < 2:
+        return ""
+    listed = ", ".join(f"{w}×{h}" for w, h in sizes)
+    return (
+        f" (the views are {listed} pixels: views without an explicit scale share one pixel "
+        "size, so resize them to one size, or give each camera its ortho_scale)"
+    )
+
+
 class VisualHullLifter:
     """The ``visual_hull`` lifter (see the module docstring)."""
 
@@ -271,6 +287,11 @@ class VisualHullLifter:
             half = max(_visible_half_extent(c) for c in cs)
             origin = np.mean([np.asarray(c.center, dtype=np.float64) for c in cs], axis=0)
             coarse = carve(ms, cs, r, origin, 2 * half)
+            if not coarse.any():
+                raise ValueError(
+                    "the views' silhouettes do not intersect: nothing is left after carving"
+                    + _size_hint([views[i] for i in carve_views])
+                )
             center, longest = _box_of(coarse, origin, 2 * half)
             side = longest * r / (r - 2)  # one free cell each side
             occ = carve(ms, cs, r, center, side)
@@ -290,6 +311,7 @@ class VisualHullLifter:
         if not occ.any():
             raise ValueError(
                 "the views' silhouettes do not intersect: nothing is left after carving"
+                + _size_hint([views[i] for i in carve_views])
             )
         structure = SparseStructure.from_occupancy(occ)
         used = [views[i] for i in carve_views]
