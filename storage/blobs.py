@@ -398,11 +398,7 @@ class FsspecBlobStore:
             client_kwargs = dict(options.get("client_kwargs") or {})
             endpoint = os.environ.get(ENDPOINT_ENV)
             if endpoint and "endpoint_url" not in client_kwargs:
-                where = urlsplit(endpoint)
-                if where.scheme not in ("http", "https") or not where.netloc:
-                    raise ValueError(
-                        f"{ENDPOINT_ENV} must look like http://host:port, got {endpoint!r}"
-                    )
+                _check_endpoint(endpoint)
                 client_kwargs["endpoint_url"] = endpoint
             if client_kwargs:
                 options["client_kwargs"] = client_kwargs
@@ -487,11 +483,18 @@ def blob_store_from_url(url: str) -> BlobStore:
         ValueError: the URL is empty, has another scheme, or is malformed; the message
             names the URL and the supported schemes.
     """
+    where = _local_path(url)
+    return LocalBlobStore(where) if where is not None else FsspecBlobStore(url)
+
+
+def _local_path(url: str) -> Path | None:
+    """The directory a local blob store URL names, None for an s3:// one; ValueError
+    (naming the URL and the supported schemes) for anything else."""
     supported = "file:// (or a plain path), s3://"
     if not url or not url.strip():
         raise ValueError(f"empty blob store URL; supported: {supported}")
     if "://" not in url:
-        return LocalBlobStore(Path(url))
+        return Path(url)
     parts = urlsplit(url)
     scheme = parts.scheme.lower()
     if scheme == "file":
@@ -501,9 +504,22 @@ def blob_store_from_url(url: str) -> BlobStore:
             )
         if not parts.path:
             raise ValueError(f"file blob store URL has no path: {url!r}")
-        return LocalBlobStore(Path(unquote(parts.path)))
+        return Path(unquote(parts.path))
     if scheme == "s3":
         if not parts.netloc:
             raise ValueError(f"s3 blob store URL has no bucket: {url!r}")
-        return FsspecBlobStore(url)
+        return None
     raise ValueError(f"unsupported blob store URL {url!r}; supported: {supported}")
+
+
+def _check_endpoint(endpoint: str) -> None:
+    where = urlsplit(endpoint)
+    if where.scheme not in ("http", "https") or not where.netloc:
+        raise ValueError(f"{ENDPOINT_ENV} must look like http://host:port, got {endpoint!r}")
+
+
+def check_blob_url(url: str, endpoint: str | None = None) -> None:
+    """ValueError naming what is wrong with a blob store URL (and, for S3, the endpoint
+    ``MESHRAG_S3_ENDPOINT_URL`` gives), without opening the store."""
+    if _local_path(url) is None and endpoint:
+        _check_endpoint(endpoint)

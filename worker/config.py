@@ -108,6 +108,12 @@ class Settings:
         ):
             if not ok:
                 raise ConfigError(f"{name} must be {rule}, not {env.get(name)!r}")
+        from storage.blobs import ENDPOINT_ENV, check_blob_url
+
+        try:
+            check_blob_url(blob_url, env.get(ENDPOINT_ENV))
+        except ValueError as exc:
+            raise ConfigError(f"MESHRAG_BLOB_URL / {ENDPOINT_ENV} cannot be used: {exc}") from None
         cross = (env.get("MESHRAG_CROSS_JOB") or "").strip().lower()
         if cross not in ("", "0", "1", "true", "false", "yes", "no"):
             raise ConfigError(f"MESHRAG_CROSS_JOB must be 0 or 1, not {cross!r}")

@@ -91,6 +91,9 @@ def test_edit_base_that_is_not_a_version_number(
     _fails(capsys, ["edit", asset, "--base", "0", "--remove-part", "0"], "start at 1")
 
 
+BLOBS = "MESHRAG_BLOB_URL / MESHRAG_S3_ENDPOINT_URL cannot be used: "
+
+
 @pytest.mark.parametrize(
     ("env", "needle"),
     [
@@ -100,6 +103,12 @@ def test_edit_base_that_is_not_a_version_number(
         ({"MESHRAG_MAX_PROMPT_MB": "0"}, "MESHRAG_MAX_PROMPT_MB must be > 0"),
         ({"MESHRAG_CROSS_JOB": "maybe"}, "MESHRAG_CROSS_JOB must be 0 or 1"),
         ({"MESHRAG_MAX_POINTS": "9" * 400}, "MESHRAG_MAX_POINTS is too large"),
+        ({"MESHRAG_BLOB_URL": "s3:///prefix"}, BLOBS + "s3 blob store URL has no bucket"),
+        ({"MESHRAG_BLOB_URL": "gs://bucket/p"}, BLOBS + "unsupported blob store URL 'gs://"),
+        (
+            {"MESHRAG_BLOB_URL": "s3://bucket/p", "MESHRAG_S3_ENDPOINT_URL": "127.0.0.1:5077"},
+            BLOBS + "MESHRAG_S3_ENDPOINT_URL must look like http://host:port",
+        ),
     ],
 )
 def test_bad_environment_names_the_variable(
@@ -320,27 +329,3 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
     answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
     with pytest.raises(Unavailable, match=r"status for 0\.6 s: the database did not answer: gone"):
         client.wait(job, timeout=0.6, poll=0.01)
-
-
-@pytest.mark.parametrize(
-    "env, needle",
-    [
-        ({"MESHRAG_BLOB_URL": "s3:///prefix"}, "s3 blob store URL has no bucket"),
-        ({"MESHRAG_BLOB_URL": "gs://bucket/p"}, "unsupported blob store URL 'gs://bucket/p'"),
-        (
-            {"MESHRAG_BLOB_URL": "s3://bucket/p", "MESHRAG_S3_ENDPOINT_URL": "127.0.0.1:5077"},
-            "MESHRAG_S3_ENDPOINT_URL must look like http://host:port",
-        ),
-    ],
-)
-def test_an_unusable_blob_store_url_is_a_configuration_error(
-    home: Path,
-    cloud: Path,
-    capsys: pytest.CaptureFixture[str],
-    monkeypatch: pytest.MonkeyPatch,
-    env: dict[str, str],
-    needle: str,
-) -> None:
-    for name, value in env.items():
-        monkeypatch.setenv(name, value)
-    _fails(capsys, ["generate", str(cloud), "--quiet"], "configuration: ", needle)

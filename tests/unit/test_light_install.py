@@ -23,6 +23,18 @@ def test_client_imports_no_torch_open3d_or_scipy() -> None:
     assert json.loads(out.stdout) == []
 
 
+def _embedded_python(code: str, home: Path, *args: str) -> object:
+    """Run ``code`` in a fresh interpreter, embedded mode in ``home``; the JSON its last
+    line prints (it must exit 0)."""
+    env = {**os.environ, "MESHRAG_HOME": str(home)}
+    env.pop("MESHRAG_BROKER_URL", None)
+    out = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.splitlines()[-1])
+
+
 def test_image_and_text_checks_at_submit_import_nothing_heavy(tmp_path: Path) -> None:
     """Uploading and validating image and text prompts is client work: Pillow and numpy."""
     code = (
@@ -40,12 +52,7 @@ def test_image_and_text_checks_at_submit_import_nothing_heavy(tmp_path: Path) ->
         "print(json.dumps(sorted(m for m in ('torch', 'open3d', 'scipy', 'trimesh.creation')"
         " if m in sys.modules)))\n"
     )
-    env = {**os.environ, "MESHRAG_HOME": str(tmp_path)}
-    env.pop("MESHRAG_BROKER_URL", None)
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
-    )
-    assert json.loads(out.stdout) == []
+    assert _embedded_python(code, tmp_path) == []
 
 
 def test_schema_command_prints_every_wire_model() -> None:
@@ -81,11 +88,7 @@ def test_import_splits_a_mesh_by_components_without_scipy_or_networkx(tmp_path: 
         "info = Client().import_mesh(obj.encode(), filename='boxes.obj')\n"
         "print(json.dumps([info.parts, info.faces]))\n"
     )
-    env = {**os.environ, "MESHRAG_HOME": str(tmp_path)}
-    env.pop("MESHRAG_BROKER_URL", None)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout.splitlines()[-1]) == [2, 24]
+    assert _embedded_python(code, tmp_path) == [2, 24]
 
 
 def test_embedded_submit_without_the_worker_extra_is_refused_before_a_job_exists(
@@ -114,13 +117,9 @@ def test_embedded_submit_without_the_worker_extra_is_refused_before_a_job_exists
 
     cloud = tmp_path / "chair.ply"
     cloud.write_bytes(write_ply(sample_surface(chair(0), 512, seed=0)))
-    env = {**os.environ, "MESHRAG_HOME": str(tmp_path / "home")}
-    env.pop("MESHRAG_BROKER_URL", None)
-    out = subprocess.run(
-        [sys.executable, "-c", code, str(cloud)], capture_output=True, text=True, env=env
-    )
-    assert out.returncode == 0, out.stderr
-    message, rows = json.loads(out.stdout.splitlines()[-1])
+    answer = _embedded_python(code, tmp_path / "home", str(cloud))
+    assert isinstance(answer, list)
+    message, rows = answer
     assert "pip install 'meshrag[worker]' (missing: open3d)" in message
     assert "MESHRAG_BROKER_URL" in message
     assert rows == [0, 0]

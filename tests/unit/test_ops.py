@@ -228,15 +228,21 @@ def test_transient_errors_are_retried_with_backoff_and_others_are_not() -> None:
     assert [backoff(n) for n in (0, 1, 2, 10)] == [0.5, 1.0, 2.0, 30.0]
 
 
-def test_health_and_metrics_embedded(settings: Settings, chair_ply: Path) -> None:
-    from worker.ops import health, metrics_text
-
+def _one_job(settings: Settings, prompt: Path) -> Client:
+    """A client whose database holds one succeeded job (embedded)."""
     client = Client(settings)
     st = client.wait(
-        client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply), segmenter="whole")),
+        client.submit(GenerateRequest(prompt=client.upload_prompt(prompt), segmenter="whole")),
         60,
     )
     assert st.state is JobState.succeeded
+    return client
+
+
+def test_health_and_metrics_embedded(settings: Settings, chair_ply: Path) -> None:
+    from worker.ops import health, metrics_text
+
+    client = _one_job(settings, chair_ply)
     report = health(client.rt)
     assert report["ok"] and [c["name"] for c in report["checks"]] == ["database", "blobs"]
     text = metrics_text(client.rt)
@@ -270,12 +276,7 @@ def test_every_metric_is_declared_and_the_server_answers_scrapes(
 
     from worker.ops import metrics_server, metrics_text
 
-    client = Client(settings)
-    st = client.wait(
-        client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply), segmenter="whole")),
-        60,
-    )
-    assert st.state is JobState.succeeded
+    client = _one_job(settings, chair_ply)
     text = metrics_text(client.rt)
     declared = set(re.findall(r"^# TYPE (\S+) (gauge|counter)$", text, re.M))
     helped = set(re.findall(r"^# HELP (\S+) ", text, re.M))
