@@ -58,7 +58,9 @@ class VersionManifest(BaseModel):
     )
     segmentation: BlobRef | None = None
     #: edits: the version edited, what guided it, and the 4x4 alignment of the base onto
-    #: the guidance (kept parts' transforms are this composed with their old ones)
+    #: the guidance. Parts are in the asset's frame (kept ones keep their transforms); the
+    #: ``cloud`` and ``structure`` of image guidance stay in the guidance's frame, which
+    #: the alignment maps the asset's frame onto
     base_version: int | None = None
     edit: dict[str, Any] | None = None
     parts: list[PartManifest]

@@ -879,7 +879,8 @@ def _bounded(kind: type, lo: float, hi: float | None = None) -> Callable[[str], 
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
+            noun = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
         if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
             span = f"{lo} to {hi}" if hi is not None else f"at least {lo}"
             raise argparse.ArgumentTypeError(f"{text} is out of range ({span})")
@@ -891,10 +892,10 @@ def _bounded(kind: type, lo: float, hi: float | None = None) -> Callable[[str], 
 
 def _writable(text: str) -> str:
     """An argparse type: an output file whose folder exists (checked before the work)."""
-    folder = Path(text).expanduser().parent
-    if not folder.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: the folder {folder} does not exist")
-    return text
+    path = Path(text).expanduser()
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: the folder {path.parent} does not exist")
+    return str(path)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -1053,7 +1054,7 @@ def parser() -> argparse.ArgumentParser:
         default=30_000,
         help="surface samples per metric",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_bounded(int, 0, 2**31 - 1), default=0)
     p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
     p.add_argument("--batch-size", type=_bounded(int, 1, 64), default=8)
@@ -1085,7 +1086,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--limit", type=_bounded(int, 0), default=0, help="only the first N meshes (0: all)"
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_bounded(int, 0, 2**31 - 1), default=0)
     p.add_argument(
         "--size",
         type=_bounded(int, 16, MAX_RENDER_PX),

@@ -729,6 +729,12 @@ def export_format(out: Path, fmt: str | None = None) -> str:
     return fmt
 
 
+def _part_order(node: str) -> tuple[int, str]:
+    """``part_7`` before ``part_012`` before ``part_1000`` (by index), other names after."""
+    stem, _, number = node.rpartition("_")
+    return (int(number), node) if stem == "part" and number.isdigit() else (2**63, node)
+
+
 def _convert_glb(glb: bytes, fmt: str) -> bytes:
     """A version's GLB as OBJ (one ``o`` object per part node, ``part_000``, … in order,
     placed) or PLY (one mesh: the format has no objects)."""
@@ -739,7 +745,7 @@ def _convert_glb(glb: bytes, fmt: str) -> bytes:
     scene: Any = trimesh.load(io.BytesIO(glb), file_type="glb")
     if fmt == "obj":
         placed = trimesh.Scene()
-        for node in sorted(scene.graph.nodes_geometry):
+        for node in sorted(scene.graph.nodes_geometry, key=_part_order):
             transform, geometry = scene.graph[node]
             part = scene.geometry[geometry].copy()
             part.apply_transform(transform)

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from schemas.errors import MeshragError
 from schemas.jobs import JobState
+from worker.history import MOVED_TOLERANCE
 from worker.pipeline.types import FloatArray, IntArray, MeshData, PointCloud
 
 if TYPE_CHECKING:
@@ -152,7 +153,8 @@ class PartCheck(NamedTuple):
     kept: int
     added: int
     dropped: int
-    #: every kept part has the base part's mesh blob key and the same stored bytes
+    #: every kept part has the base part's mesh blob key, the same stored bytes and the
+    #: same transform (an edit keeps the asset's frame: a kept part does not move)
     identical: bool
 
 
@@ -171,8 +173,11 @@ def kept_parts(client: Client, asset_id: uuid.UUID, base: int, version: int) -> 
             continue
         kept += 1
         seen.add(part.part_id)
-        if part.mesh.key != before.mesh.key or client.rt.blobs.get(part.mesh) != (
-            client.rt.blobs.get(before.mesh)
+        moved = np.max(np.abs(np.subtract(part.transform, before.transform))) > MOVED_TOLERANCE
+        if (
+            moved
+            or part.mesh.key != before.mesh.key
+            or client.rt.blobs.get(part.mesh) != client.rt.blobs.get(before.mesh)
         ):
             identical = False
     dropped = len(client.manifest(asset_id, base).parts) - len(seen)
@@ -263,7 +268,7 @@ class EditEvalReport:
             "",
             f"edit beats from-scratch on F@0.02: {s['edit_beats_scratch_f_score_002']} of "
             f"{s['edited']} objects",
-            f"kept parts byte-identical: {identical} ({s['kept_parts']} kept, "
+            f"kept parts unchanged (bytes and place): {identical} ({s['kept_parts']} kept, "
             f"{s['added_parts']} added, {s['dropped_parts']} dropped over {s['edited']} edits)",
         ]
         for name, error in s["edit_errors"].items():

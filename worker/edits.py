@@ -100,7 +100,7 @@ def _guidance_cloud(
 
 def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UUID) -> EditPlan:
     """Decide what the edit keeps and what it generates (see the module docstring)."""
-    from worker.pipeline.edit import residual_of, sample_parts
+    from worker.pipeline.edit import residual_of, sample_parts, to_frame
 
     _check_base_is_head(rt, request, base_id)
     number, manifest, placed = load_base(rt, base_id)
@@ -191,14 +191,6 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
             cloud.subset(residual.residual), np.linalg.inv(alignment).astype(np.float64)
         )
     return plan
-
-
-def to_frame(cloud: PointCloud, transform: FloatArray) -> PointCloud:
-    """``cloud`` (n points) moved by the affine ``transform`` (4, 4), normals with it."""
-    from worker.pipeline.retrieve import apply_transform, transform_normals
-
-    normals = None if cloud.normals is None else transform_normals(cloud.normals, transform)
-    return PointCloud(apply_transform(cloud.points, transform), normals)
 
 
 def _check_base_is_head(rt: Any, request: EditRequest, base_id: uuid.UUID) -> None:

@@ -188,6 +188,39 @@ def test_guidance_in_another_frame_leaves_the_version_in_the_assets_frame(
     np.testing.assert_allclose(bounds[1], bounds[0], atol=0.02)  # not half the size
 
 
+def test_the_residual_of_guidance_in_another_frame_lands_in_the_assets_frame(
+    client: Client,
+) -> None:
+    """The base lacks a leg; the guidance is the whole chair at half size, elsewhere. The
+    new parts are generated from the residual brought back by the inverse alignment: where
+    the leg is in the asset's frame, not where it is in the guidance's."""
+    import trimesh
+
+    boxes = chair_boxes(0)
+    meshes = {name: _box_mesh(lo, hi) for name, (lo, hi) in boxes.items()}
+    base = sample_parts([m for name, m in meshes.items() if name != "leg1"], 8192, seed=1)
+    full = sample_parts(list(meshes.values()), 8192, seed=0)
+    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, base))), 120)
+    assert st.state is JobState.succeeded and st.result is not None, st.error
+    aid = st.result.asset_id
+    other = PointCloud(0.5 * full.points + np.array([0.3, -0.2, 0.1]), full.normals)
+    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, other, "other.ply"))
+    est = client.wait(client.submit(edit), 120)
+    assert est.state is JobState.succeeded, est.error
+    m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
+    assert m2.edit is not None and m2.edit["alignment_start"] == "box"
+    old = {p.part_id for p in m1.parts}
+    new = {f"part_{p.index:03d}" for p in m2.parts if p.part_id not in old}
+    assert new
+    scene = trimesh.load(client.export(aid, client.settings.home / "v2.glb", version=2))
+    lo, hi = (np.asarray(v, dtype=np.float64) for v in boxes["leg1"])
+    for node in new:
+        transform, geometry = scene.graph[node]
+        placed = trimesh.transform_points(scene.geometry[geometry].vertices, transform)
+        centre = placed.mean(axis=0)
+        assert np.all(centre > lo - 0.05) and np.all(centre < hi + 0.05), (node, centre, lo, hi)
+
+
 def test_part_operations_remove_regenerate_add(client: Client) -> None:
     st, _, _ = _half_chair(client)
     aid = st.result.asset_id  # type: ignore[attr-defined]

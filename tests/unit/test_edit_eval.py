@@ -94,21 +94,25 @@ def test_image_scores_match_the_gt_renders_only_for_the_gt() -> None:
 
 
 class _FakeClient:
-    """manifest(asset, version) and rt.blobs.get(ref), from part lists."""
+    """manifest(asset, version) and rt.blobs.get(ref), from part lists: (part id, mesh
+    key) or (part id, mesh key, x offset of the part's transform)."""
 
-    def __init__(self, versions: dict[int, list[tuple[str, str]]], blobs: dict[str, bytes]):
+    def __init__(self, versions: dict[int, list[tuple[Any, ...]]], blobs: dict[str, bytes]):
         self._versions, self._blobs = versions, blobs
         self.rt = SimpleNamespace(blobs=SimpleNamespace(get=lambda ref: self._blobs[ref.key]))
 
     def manifest(self, asset_id: uuid.UUID, version: int) -> Any:
-        parts = [
-            SimpleNamespace(part_id=pid, mesh=SimpleNamespace(key=key))
-            for pid, key in self._versions[version]
-        ]
+        parts = []
+        for pid, key, *offset in self._versions[version]:
+            transform = np.eye(4)
+            transform[0, 3] = offset[0] if offset else 0.0
+            parts.append(
+                SimpleNamespace(part_id=pid, mesh=SimpleNamespace(key=key), transform=transform)
+            )
         return SimpleNamespace(parts=parts)
 
 
-def test_kept_parts_compares_keys_and_bytes() -> None:
+def test_kept_parts_compares_keys_bytes_and_place() -> None:
     blobs = {"k1": b"one", "k2": b"two", "k3": b"three", "k4": b"two"}
     v1 = [("a", "k1"), ("b", "k2")]
     asset = uuid.uuid4()
@@ -119,6 +123,9 @@ def test_kept_parts_compares_keys_and_bytes() -> None:
     assert kept_parts(rekeyed, asset, 1, 2) == (2, 0, 0, False)
     changed: Any = _FakeClient({1: v1, 2: [("a", "k1"), ("b", "k3")]}, blobs)
     assert kept_parts(changed, asset, 1, 2) == (2, 0, 0, False)
+    # the same mesh moved is not kept as is either: an edit keeps the asset's frame
+    moved: Any = _FakeClient({1: v1, 2: [("a", "k1"), ("b", "k2", 0.5)]}, blobs)
+    assert kept_parts(moved, asset, 1, 2) == (2, 0, 0, False)
     # parts without an id cannot be matched: counted as added
     dropping: Any = _FakeClient({1: v1, 2: [("b", "k2"), ("c", "k3")]}, blobs)
     assert kept_parts(dropping, asset, 1, 2) == (1, 1, 1, True)
@@ -160,11 +167,14 @@ def test_markdown_table_from_hand_made_rows() -> None:
     assert "| **mean** | edit (v1 → v2) | 0.7500 |" in md
     assert "| **mean** | from scratch | 0.7500 |" in md
     assert "edit beats from-scratch on F@0.02: 1 of 2 objects" in md
-    assert "kept parts byte-identical: yes (6 kept, 4 added, 2 dropped over 2 edits)" in md
+    assert (
+        "kept parts unchanged (bytes and place): yes (6 kept, 4 added, 2 dropped over 2 edits)"
+        in md
+    )
 
     bad = EditEvalReport([_row("chair", 0.9, 0.7), _row("mug", 0.9, 0.8, identical=False)])
     assert "edit beats from-scratch on F@0.02: 2 of 2 objects" in bad.to_markdown()
-    assert "kept parts byte-identical: no" in bad.to_markdown()
+    assert "kept parts unchanged (bytes and place): no" in bad.to_markdown()
 
 
 def test_a_failed_edit_shows_dashes_and_is_not_counted() -> None:

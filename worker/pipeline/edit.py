@@ -166,6 +166,13 @@ class Residual:
         return float(self.residual.mean()) if len(self.residual) else 0.0
 
 
+def to_frame(cloud: PointCloud, transform: FloatArray) -> PointCloud:
+    """``cloud`` (n points, normals optional) moved by the affine ``transform`` (4, 4);
+    normals by its inverse transpose, unit length."""
+    normals = None if cloud.normals is None else transform_normals(cloud.normals, transform)
+    return PointCloud(apply_transform(cloud.points, transform), normals)
+
+
 def residual_of(
     placed_parts: list[MeshData],
     guidance: PointCloud,

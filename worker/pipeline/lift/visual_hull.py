@@ -246,9 +246,9 @@ def _size_hint(views: list[ImageView]) -> str:
     reads as two sizes."""
     shared = [v for v in views if v.camera.projection == "orthographic"]
     shared = [v for v in shared if v.camera.ortho_scale is None]
-    sizes = sorted({(v.camera.width, v.camera.height) for v in shared})
-    if len(sizes) < 2:
+    if len({v.camera.height for v in shared}) < 2:  # the shared pixel size is by height
         return ""
+    sizes = sorted({(v.camera.width, v.camera.height) for v in shared})
     listed = ", ".join(f"{w}×{h}" for w, h in sizes)
     return (
         f" (the views are {listed} pixels: views without an explicit scale share one pixel "
