@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import uuid
+
 import numpy as np
 import pytest
 
-from schemas import Conflict, EditRequest, GenerateRequest, JobState, PartOps
+from schemas import Conflict, EditRequest, GenerateRequest, JobState, PartOps, VersionManifest
 from schemas.errors import InvalidRequest, NotFound
 from storage.models import AssetVersion
 from worker.client import Client
@@ -157,6 +159,30 @@ def test_a_point_cloud_edit_keeps_the_base_and_generates_only_the_residual(
     assert f_score(pts, full.points, 0.03) > 0.8
 
 
+def _edit_with_the_chair_elsewhere(
+    client: Client, drop: str | None
+) -> tuple[uuid.UUID, VersionManifest, VersionManifest]:
+    """Version 1 from the chair's boxes (without ``drop``), then an edit guided by the whole
+    chair at half size and moved, as named views lift it: (asset, manifest 1, manifest 2)."""
+    meshes = {name: _box_mesh(lo, hi) for name, (lo, hi) in chair_boxes(0).items()}
+    full = sample_parts(list(meshes.values()), 8192, seed=0)
+    base = (
+        full
+        if drop is None
+        else sample_parts([m for name, m in meshes.items() if name != drop], 8192, seed=1)
+    )
+    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, base))), 120)
+    assert st.state is JobState.succeeded and st.result is not None, st.error
+    aid = st.result.asset_id
+    other = PointCloud(0.5 * full.points + np.array([0.3, -0.2, 0.1]), full.normals)
+    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, other, "other.ply"))
+    est = client.wait(client.submit(edit), 120)
+    assert est.state is JobState.succeeded, est.error
+    m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
+    assert m2.edit is not None and m2.edit["alignment_start"] == "box"
+    return aid, m1, m2
+
+
 def test_guidance_in_another_frame_leaves_the_version_in_the_assets_frame(
     client: Client,
 ) -> None:
@@ -166,18 +192,10 @@ def test_guidance_in_another_frame_leaves_the_version_in_the_assets_frame(
     come back by the inverse alignment (such an edit shrank the whole asset before)."""
     import trimesh
 
-    boxes = list(chair_boxes(0).values())
-    full = sample_parts([_box_mesh(lo, hi) for lo, hi in boxes], 8192, seed=0)
-    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, full))), 120)
-    assert st.state is JobState.succeeded and st.result is not None, st.error
-    aid = st.result.asset_id
-    other = PointCloud(0.5 * full.points + np.array([0.3, -0.2, 0.1]), full.normals)
-    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, other, "other.ply"))
-    est = client.wait(client.submit(edit), 120)
-    assert est.state is JobState.succeeded, est.error
-    m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
-    assert m2.edit is not None and m2.edit["alignment_start"] == "box"
-    assert np.asarray(m2.edit["alignment"])[0, 0] == pytest.approx(0.5, abs=0.05)
+    aid, m1, m2 = _edit_with_the_chair_elsewhere(client, drop=None)
+    assert m2.edit is not None and np.asarray(m2.edit["alignment"])[0, 0] == pytest.approx(
+        0.5, abs=0.05
+    )
     before = {p.part_id: p.transform for p in m1.parts}
     assert set(before) <= {p.part_id for p in m2.parts}
     assert all(p.transform == before[p.part_id] for p in m2.parts if p.part_id in before)
@@ -196,19 +214,8 @@ def test_the_residual_of_guidance_in_another_frame_lands_in_the_assets_frame(
     the leg is in the asset's frame, not where it is in the guidance's."""
     import trimesh
 
+    aid, m1, m2 = _edit_with_the_chair_elsewhere(client, drop="leg1")
     boxes = chair_boxes(0)
-    meshes = {name: _box_mesh(lo, hi) for name, (lo, hi) in boxes.items()}
-    base = sample_parts([m for name, m in meshes.items() if name != "leg1"], 8192, seed=1)
-    full = sample_parts(list(meshes.values()), 8192, seed=0)
-    st = client.wait(client.submit(GenerateRequest(prompt=_cloud_prompt(client, base))), 120)
-    assert st.state is JobState.succeeded and st.result is not None, st.error
-    aid = st.result.asset_id
-    other = PointCloud(0.5 * full.points + np.array([0.3, -0.2, 0.1]), full.normals)
-    edit = EditRequest(asset_id=aid, guidance=_cloud_prompt(client, other, "other.ply"))
-    est = client.wait(client.submit(edit), 120)
-    assert est.state is JobState.succeeded, est.error
-    m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
-    assert m2.edit is not None and m2.edit["alignment_start"] == "box"
     old = {p.part_id for p in m1.parts}
     new = {f"part_{p.index:03d}" for p in m2.parts if p.part_id not in old}
     assert new
