@@ -529,17 +529,11 @@ class Client:
         )
 
     def waiting(self, queue: str) -> int:
-        """How many messages wait in ``queue`` on the broker (all priorities), not counting
-        those a worker holds; 0 for a queue the broker does not know yet."""
-        from amqp.exceptions import ChannelError
+        """How many messages wait in ``queue`` on the broker (``worker.ops.queue_depths``)."""
+        from worker.ops import queue_depths
 
-        with self._app().connection_for_write() as conn:
-            try:
-                return int(
-                    conn.default_channel.queue_declare(queue=queue, passive=True).message_count
-                )
-            except ChannelError:  # Redis drops an empty queue's list: none waiting
-                return 0
+        assert self.settings.broker_url is not None, "embedded mode has no broker"
+        return queue_depths(self.settings.broker_url, (queue,))[queue]
 
     @_answers
     def status(self, job_id: uuid.UUID | str) -> JobStatus:

@@ -34,13 +34,14 @@ def _check(name: str, fn: Callable[[], Any]) -> dict[str, Any]:
         return {"name": name, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
 
 
-def queue_depths(broker_url: str) -> dict[str, int]:
-    """Messages waiting per queue on a Redis broker (all priority steps summed)."""
+def queue_depths(broker_url: str, queues: tuple[str, ...] = QUEUES) -> dict[str, int]:
+    """Messages waiting per queue on a Redis broker (all priority steps summed), not those
+    a worker holds; 0 for a queue Redis does not hold (it drops an empty queue's lists)."""
     import redis
 
     r = redis.Redis.from_url(broker_url, socket_timeout=3)
     out = {}
-    for q in QUEUES:
+    for q in queues:
         keys = [q, *(k.decode() for k in r.scan_iter(match=f"{q}{_PRIORITY_SEP}*"))]
         out[q] = int(sum(r.llen(k) for k in keys))
     return out
