@@ -205,8 +205,7 @@ def plan(self: Any, job_id: str) -> dict[str, Any]:
         return {"job": job_id, "status": "skipped"}
     priority = self.request.delivery_info.get("priority") if self.request.delivery_info else None
     options = {"priority": priority} if priority is not None else {}
-    body = finalize.si(job_id).set(task_id=task_id(job_id, "finalize"), **options)
-    body = body.on_error(on_chord_error.s(job_id))
+    body = _finalize_signature(job_id, **options)
     if not batches:  # an edit that generates nothing (it only removes parts): finalize alone
         body.apply_async()
         return {"job": job_id, "status": "planned", "batches": 0}
@@ -278,9 +277,14 @@ def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
     with rt.db.session() as s:
         repo.touch_job(s, job_id, count_attempt=True)
     log.warning("chord of job %s failed (%s) with every part settled: finalizing", job_id, exc)
-    body = finalize.si(str(job_id)).set(task_id=task_id(job_id, "finalize"))
-    body.on_error(on_chord_error.s(str(job_id))).apply_async()
+    _finalize_signature(str(job_id)).apply_async()
     return True
+
+
+def _finalize_signature(job_id: str, **options: Any) -> Any:
+    """The job's finalize task, its error callback linked (a failure still ends the job)."""
+    body = finalize.si(job_id).set(task_id=task_id(job_id, "finalize"), **options)
+    return body.on_error(on_chord_error.s(job_id))
 
 
 @app.task(name=TASK_ON_ERROR)
