@@ -60,6 +60,11 @@ def _number(env: dict[str, str], name: str, default: float, kind: type = float) 
     return value
 
 
+def unusable_blob_store(exc: ValueError) -> ConfigError:
+    """The ConfigError for a blob store URL (or S3 endpoint) that ``exc`` says is bad."""
+    return ConfigError(f"MESHRAG_BLOB_URL / MESHRAG_S3_ENDPOINT_URL cannot be used: {exc}")
+
+
 @dataclass(frozen=True)
 class Settings:
     home: Path
@@ -113,7 +118,7 @@ class Settings:
         try:
             check_blob_url(blob_url, env.get(ENDPOINT_ENV))
         except ValueError as exc:
-            raise ConfigError(f"MESHRAG_BLOB_URL / {ENDPOINT_ENV} cannot be used: {exc}") from None
+            raise unusable_blob_store(exc) from None
         cross = (env.get("MESHRAG_CROSS_JOB") or "").strip().lower()
         if cross not in ("", "0", "1", "true", "false", "yes", "no"):
             raise ConfigError(f"MESHRAG_CROSS_JOB must be 0 or 1, not {cross!r}")

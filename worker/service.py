@@ -31,7 +31,7 @@ from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
-from worker.config import ConfigError, Settings
+from worker.config import Settings, unusable_blob_store
 from worker.pipeline.types import IntArray, PointCloud
 
 log = logging.getLogger("meshrag.service")
@@ -76,10 +76,8 @@ class Runtime:
                 return cast(BlobStore, self.__dict__["blobs"])
             try:
                 store = blob_store_from_url(self.settings.blob_url)
-            except ValueError as exc:  # a malformed URL or endpoint: the operator's to fix
-                raise ConfigError(
-                    f"MESHRAG_BLOB_URL / MESHRAG_S3_ENDPOINT_URL cannot be used: {exc}"
-                ) from exc
+            except ValueError as exc:  # settings made without from_env's check
+                raise unusable_blob_store(exc) from exc
             self.__dict__["blobs"] = store
             return store
 
