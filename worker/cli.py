@@ -1162,15 +1162,13 @@ def main(argv: list[str] | None = None) -> int:
         # Unavailable is temporary: the same command may work later
         return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
     except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
-        from worker.client import database_away, database_reason
+        from worker.client import database_unavailable
 
-        if not database_away(exc):  # a schema or permission problem: as itself
+        away = database_unavailable(exc)
+        if away is None:  # a schema or permission problem: as itself
             raise
         # the database is down or unreachable: temporary, and not the job's failure
-        print(
-            f"meshrag: unavailable: the database did not answer: {database_reason(exc)}",
-            file=sys.stderr,
-        )
+        print(f"meshrag: {away.code.value}: {away.message}", file=sys.stderr)
         return EXIT_TEMPFAIL
     except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)

@@ -111,11 +111,15 @@ def database_away(exc: BaseException) -> bool:
     return True
 
 
-def database_reason(exc: BaseException) -> str:
-    """The driver's message of a SQLAlchemy error, first line only."""
+def database_unavailable(exc: BaseException) -> Unavailable | None:
+    """The Unavailable a SQLAlchemy error means (:func:`database_away`), naming the
+    driver's reason (first line only); None for any other error."""
+    if not database_away(exc):
+        return None
     orig = getattr(exc, "orig", None)
     reason = (str(orig) if orig is not None else str(exc)).strip()
-    return reason.splitlines()[0] if reason else type(exc).__name__
+    first = reason.splitlines()[0] if reason else type(exc).__name__
+    return Unavailable(f"the database did not answer: {first}")
 
 
 def _answers(method: F) -> F:
@@ -128,9 +132,10 @@ def _answers(method: F) -> F:
         try:
             return method(*args, **kwargs)
         except (OperationalError, InterfaceError) as exc:
-            if not database_away(exc):
+            away = database_unavailable(exc)
+            if away is None:
                 raise
-            raise Unavailable(f"the database did not answer: {database_reason(exc)}") from exc
+            raise away from exc
         except BlobStoreUnavailable as exc:
             raise Unavailable(str(exc)) from exc
 
