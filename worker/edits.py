@@ -24,7 +24,7 @@ from schemas.requests import EditRequest, PartOps
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobRef
-from worker.pipeline.types import FloatArray, MeshData, PointCloud
+from worker.pipeline.types import MeshData, PointCloud
 
 
 @dataclass
@@ -77,13 +77,9 @@ def resolve_parts(manifest: VersionManifest, refs: list[str]) -> list[int]:
     return out
 
 
-def _compose(parts: list[PartManifest], alignment: FloatArray) -> list[dict[str, Any]]:
-    return [
-        p.model_copy(
-            update={"transform": (alignment @ np.asarray(p.transform, dtype=np.float64)).tolist()}
-        ).model_dump(mode="json")
-        for p in parts
-    ]
+def _kept(parts: list[PartManifest]) -> list[dict[str, Any]]:
+    """The base's parts an edit keeps, as they are (the version stays in the asset's frame)."""
+    return [p.model_dump(mode="json") for p in parts]
 
 
 def _guidance_cloud(
@@ -120,7 +116,7 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         kept = [p for n, p in enumerate(manifest.parts) if n not in gone]
         record.update(
             alignment=np.eye(4).tolist(),
-            kept=_compose(kept, np.eye(4)),
+            kept=_kept(kept),
             removed=[manifest.parts[n].part_id or str(manifest.parts[n].index) for n in removed],
             regenerated=[
                 manifest.parts[n].part_id or str(manifest.parts[n].index) for n in regenerated
@@ -176,7 +172,7 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         alignment_residual=residual.alignment.residual,
         # the version stays in the asset's frame: kept parts where they were, the residual
         # brought back from the guidance's frame (named views have no absolute size)
-        kept=_compose(list(manifest.parts), np.eye(4)),
+        kept=_kept(list(manifest.parts)),
         removed=[],
         regenerated=[],
         guidance_points=len(cloud),
