@@ -241,15 +241,8 @@ def create_job(
     Returns (job, created). The same key with a different request is refused.
     """
     if idempotency_key is not None:
-        existing = session.scalars(
-            select(Job).where(Job.idempotency_key == idempotency_key)
-        ).one_or_none()
+        existing = job_for_key(session, idempotency_key, request_hash)
         if existing is not None:
-            if existing.request_hash != request_hash:
-                raise InvalidRequest(
-                    f"idempotency key {idempotency_key!r} was used for a different request "
-                    f"(job {existing.id})"
-                )
             return existing, False
     job = Job(
         kind=kind,
@@ -848,3 +841,15 @@ def generation_progress(session: Session, job_id: uuid.UUID) -> float:
 
 def find_job_by_key(session: Session, idempotency_key: str) -> Job | None:
     return session.scalars(select(Job).where(Job.idempotency_key == idempotency_key)).one_or_none()
+
+
+def job_for_key(session: Session, idempotency_key: str, request_hash: str) -> Job | None:
+    """The job an idempotency key names, None when the key is new; a key used for a
+    different request (another ``request_hash``) is refused (InvalidRequest)."""
+    existing = find_job_by_key(session, idempotency_key)
+    if existing is not None and existing.request_hash != request_hash:
+        raise InvalidRequest(
+            f"idempotency key {idempotency_key!r} was used for a different request "
+            f"(job {existing.id})"
+        )
+    return existing

@@ -370,21 +370,13 @@ class Client:
             _check_embedded_install()
         else:
             self._app()  # a broker configuration that cannot work: refused before a job
-        base_id: uuid.UUID | None = None
-        if isinstance(request, EditRequest):
-            from worker.edits import check_edit
-
-            # the checks resolve the base once; without them, resolve it all the same
-            base_id = self._validate_edit(request) if validate else check_edit(self.rt, request)
-        elif validate:
-            self.validate(request)
-        try:
-            job_id, created = self._insert_job(request, base_id)
-        except IntegrityError:
-            if request.idempotency_key is None:
-                raise
-            # a concurrent submit with the same key won the insert: that job is this one
-            job_id, created = self._insert_job(request, base_id)
+        known = self._job_for_key(request)
+        if known is not None:
+            # a retry: the job exists, and checking the request again would judge it
+            # against what the job itself changed (an edit's "head" is now its own version)
+            job_id, created = known, False
+        else:
+            job_id, created = self._checked_insert(request, validate)
         if not created:  # a retry of a submit that could not enqueue its job sends it now
             with self.rt.db.session() as s:
                 created = repo.revive_undispatched(s, job_id)
@@ -406,6 +398,35 @@ class Client:
                     message += "; submit it again with the same idempotency key to retry"
                 raise Unavailable(message, job_id=job_id) from exc
         return job_id
+
+    def _job_for_key(self, request: GenerateRequest | EditRequest) -> uuid.UUID | None:
+        """The job the request's idempotency key already names (a different request under
+        that key is refused), None for a new key or none."""
+        if request.idempotency_key is None:
+            return None
+        with self.rt.db.session() as s:
+            job = repo.job_for_key(s, request.idempotency_key, _request_hash(request))
+            return None if job is None else job.id
+
+    def _checked_insert(
+        self, request: GenerateRequest | EditRequest, validate: bool
+    ) -> tuple[uuid.UUID, bool]:
+        """Check the request (an edit's base resolved), then insert its job; (id, created)."""
+        base_id: uuid.UUID | None = None
+        if isinstance(request, EditRequest):
+            from worker.edits import check_edit
+
+            # the checks resolve the base once; without them, resolve it all the same
+            base_id = self._validate_edit(request) if validate else check_edit(self.rt, request)
+        elif validate:
+            self.validate(request)
+        try:
+            return self._insert_job(request, base_id)
+        except IntegrityError:
+            if request.idempotency_key is None:
+                raise
+            # a concurrent submit with the same key won the insert: that job is this one
+            return self._insert_job(request, base_id)
 
     def _insert_job(
         self, request: GenerateRequest | EditRequest, base_id: uuid.UUID | None = None

@@ -77,6 +77,22 @@ def resolve_parts(manifest: VersionManifest, refs: list[str]) -> list[int]:
     return out
 
 
+def resolve_ops(manifest: VersionManifest, ops: PartOps) -> tuple[list[int], list[int]]:
+    """Positions in ``manifest.parts`` of the parts ``ops`` removes and regenerates, each
+    part once (a part named twice, by id and by index or repeated, counts once). A part
+    both removed and regenerated, however it is named, is refused (InvalidRequest)."""
+    removed = list(dict.fromkeys(resolve_parts(manifest, ops.remove)))
+    regenerated = list(dict.fromkeys(resolve_parts(manifest, ops.regenerate)))
+    both = set(removed) & set(regenerated)
+    if both:
+        part = manifest.parts[min(both)]
+        raise InvalidRequest(
+            f"part {part.index} ({part.part_id or 'no id'}) of version {manifest.version} is "
+            "both removed and regenerated"
+        )
+    return removed, regenerated
+
+
 def _kept(parts: list[PartManifest]) -> list[dict[str, Any]]:
     """The base's parts an edit keeps, as they are (the version stays in the asset's frame)."""
     return [p.model_dump(mode="json") for p in parts]
@@ -110,8 +126,7 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
     }
     guidance = request.guidance
     if isinstance(guidance, PartOps):
-        removed = resolve_parts(manifest, guidance.remove)
-        regenerated = resolve_parts(manifest, guidance.regenerate)
+        removed, regenerated = resolve_ops(manifest, guidance)
         gone = set(removed) | set(regenerated)
         kept = [p for n, p in enumerate(manifest.parts) if n not in gone]
         record.update(
@@ -207,18 +222,21 @@ def _check_base_is_head(rt: Any, request: EditRequest, base_id: uuid.UUID) -> No
 def check_edit(rt: Any, request: EditRequest) -> uuid.UUID:
     """Submit-time checks of an edit; returns the base version's id.
 
-    The asset and base version exist; part operations name parts the base has.
+    The asset and base version exist; a base given by number is still the head unless
+    the edit branches (Conflict); part operations name parts the base has, none both
+    removed and regenerated.
     """
     with rt.db.session() as s:
         version = repo.get_version(
             s, request.asset_id, None if request.base_version == "head" else request.base_version
         )
         base_id, manifest_key = version.id, version.manifest_key
+    if request.base_version != "head":
+        _check_base_is_head(rt, request, base_id)
     guidance = request.guidance
     if isinstance(guidance, PartOps):
         manifest = VersionManifest.model_validate_json(rt.blobs.get(manifest_key))
-        removed = set(resolve_parts(manifest, guidance.remove))
-        resolve_parts(manifest, guidance.regenerate)  # named parts must exist too
+        removed, _ = resolve_ops(manifest, guidance)
         if len(removed) == len(manifest.parts) and not (guidance.add or guidance.regenerate):
             raise InvalidRequest("the edit removes every part: nothing would be left")
     return base_id

@@ -175,10 +175,11 @@ def test_edit_removes_a_part_and_refuses_a_stale_base(tmp_path: Path, chair_ply:
     stale = meshrag(
         home, "edit", asset, "--base", "1", "--remove-part", "1", "--quiet", "--json", check=False
     )
-    assert stale.returncode == 1 and "no longer the head" in stale.stderr
-    failed = json.loads(stale.stdout)  # the error as `status --json` gives it
-    assert failed["state"] == "failed" and failed["error"]["code"] == "conflict"
-    assert "no longer the head" in failed["error"]["message"]
+    # refused at submit: no job (a web backend answers 409)
+    assert stale.returncode == 2 and "no longer the head" in stale.stderr
+    refused = json.loads(stale.stdout)
+    assert refused["error"]["code"] == "conflict"
+    assert "no longer the head" in refused["error"]["message"]
     branch = json.loads(
         meshrag(
             home,

@@ -9,7 +9,8 @@ import pytest
 
 from schemas import Conflict, EditRequest, GenerateRequest, JobState, PartOps, VersionManifest
 from schemas.errors import InvalidRequest, NotFound
-from storage.models import AssetVersion
+from storage.models import AssetVersion, Job
+from worker import service
 from worker.client import Client
 from worker.config import Settings
 from worker.pipeline.edit import align_base, drop_specks, explained, residual_of, sample_parts
@@ -271,11 +272,19 @@ def test_stale_base_conflicts_unless_it_branches_and_failures_leave_no_version(
     ok = client.wait(client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=[first]))), 60)
     assert ok.state is JobState.succeeded and ok.result is not None and ok.result.version == 2
     stale = EditRequest(asset_id=aid, base_version=1, guidance=PartOps(remove=[first]))
-    bad = client.wait(client.submit(stale), 60)
-    assert bad.state is JobState.failed and bad.error is not None
-    assert bad.error.code.value == "conflict"
-    assert "base version 1 is no longer the head" in bad.error.message
-    assert "(the head is version 2)" in bad.error.message
+    # refused at submit (a web backend answers 409), no job made
+    with client.rt.db.session() as s:
+        jobs = s.query(Job).count()
+    with pytest.raises(Conflict, match=r"base version 1 is no longer the head.*head is version 2"):
+        client.submit(stale)
+    with client.rt.db.session() as s:
+        assert s.query(Job).count() == jobs
+    # the head moving between submit and plan: the job fails with the conflict
+    with client.rt.db.session() as s:
+        v1 = s.query(AssetVersion).filter_by(asset_id=aid, number=1).one().id
+    raced, _ = client._insert_job(stale, v1)
+    with pytest.raises(Conflict, match="base version 1 is no longer the head"):
+        service.plan(client.rt, raced)
     branched = client.wait(client.submit(stale.model_copy(update={"branch": True})), 60)
     assert branched.state is JobState.succeeded, branched.error
     assert branched.result is not None
@@ -313,3 +322,37 @@ def test_bad_edits_are_refused_at_submit(client: Client) -> None:
     with pytest.raises(ValueError, match="at least one of remove, regenerate, add"):
         PartOps()
     assert Conflict  # the conflict error is part of the wire contract
+
+
+def test_a_retried_edit_returns_its_job_even_after_it_changed_the_head(client: Client) -> None:
+    """The web backend's retry after a timeout: the same edit and key, sent again once the
+    edit has made its version (so "head" is the edit's own result, without the removed
+    part), is the same job, not a 400 for a part that is no longer there."""
+    st, _, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    edit = EditRequest(asset_id=aid, guidance=PartOps(remove=["0"]), idempotency_key="edit-1")
+    job = client.submit(edit)
+    assert client.wait(job, 60).state is JobState.succeeded
+    assert client.submit(edit) == job
+    assert client.asset(aid).head == 2  # not run again
+    other = edit.model_copy(update={"guidance": PartOps(remove=["1"])})
+    with pytest.raises(InvalidRequest, match="idempotency key 'edit-1' was used for a different"):
+        client.submit(other)
+
+
+def test_parts_named_twice_count_once_and_a_part_both_removed_and_regenerated_is_refused(
+    client: Client,
+) -> None:
+    st, _, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    m1 = client.manifest(aid, 1)
+    p = m1.parts[1]
+    with pytest.raises(InvalidRequest, match=f"part {p.index} .* both removed and regenerated"):
+        both = PartOps(remove=[str(p.index)], regenerate=[p.part_id])
+        client.submit(EditRequest(asset_id=aid, guidance=both))
+    twice = PartOps(regenerate=[str(p.index), p.part_id, str(p.index)], generator="hull")
+    est = client.wait(client.submit(EditRequest(asset_id=aid, guidance=twice)), 120)
+    assert est.state is JobState.succeeded, est.error
+    m2 = client.manifest(aid, 2)
+    assert len(m2.parts) == len(m1.parts)  # one part made again, not three copies
+    assert m2.edit is not None and m2.edit["regenerated"] == [p.part_id]
