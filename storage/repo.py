@@ -35,6 +35,19 @@ def _expire_loaded(session: Session, cls: type) -> None:
             session.expire(obj)
 
 
+def write_lock(session: Session, table: Table, row_id: uuid.UUID) -> None:
+    """On SQLite, take the database's write lock now, before this transaction reads the
+    row it is about to change: a no-op UPDATE of the row (waiting, up to the busy timeout,
+    for another writer to commit). ``FOR UPDATE`` is a no-op there, and the driver runs
+    reads outside any transaction until the first write, so two writers would both read
+    the same state (the next version number, a job's seconds) and the second would fail on
+    it. On PostgreSQL nothing is done: the reads that follow lock their rows ``FOR UPDATE``.
+    """
+    if session.get_bind().dialect.name == "sqlite":
+        c = table.c  # updated_at set to itself: its onupdate must not move the job's clock
+        session.execute(update(table).where(c.id == row_id).values(updated_at=c.updated_at))
+
+
 def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
     """Remember blobs the database refers to: one INSERT … ON CONFLICT DO NOTHING.
 
@@ -146,10 +159,12 @@ def commit_version(
     as the parent; a version id (or None for "no versions yet") must still be the head,
     else :class:`Conflict` — unless ``branch_from`` names a version, which then becomes
     the parent of a version committed beside the head (the head does not move). The asset
-    row is locked (``FOR UPDATE`` on PostgreSQL; SQLite serializes writers) so numbers stay
+    row is locked (``FOR UPDATE`` on PostgreSQL; on SQLite the database's write lock is
+    taken first, :func:`write_lock`) so numbers stay
     gapless and unique. ``also_record``: more blobs the version refers to (recorded in the
     same INSERT as the mesh and manifest).
     """
+    write_lock(session, ASSETS, asset_id)
     asset = session.scalars(
         select(Asset).where(Asset.id == asset_id).with_for_update()
     ).one_or_none()
@@ -266,6 +281,7 @@ def create_job(
 def get_job(session: Session, job_id: uuid.UUID, *, lock: bool = False) -> Job:
     stmt = select(Job).where(Job.id == job_id)
     if lock:
+        write_lock(session, JOBS, job_id)
         stmt = stmt.with_for_update()
     job = session.scalars(stmt).one_or_none()
     if job is None:
@@ -351,6 +367,7 @@ def _lock_job(session: Session, job_id: uuid.UUID) -> LockedJob:
     """Lock the job's row (``FOR UPDATE``) and read its status, cancel flag and seconds;
     NotFound for an unknown job. Every read-modify-write of a job's seconds starts here."""
     j = JOBS.c
+    write_lock(session, JOBS, job_id)
     row = session.execute(
         select(j.status, j.cancel_requested, j.stage_seconds, j.task_seconds)
         .where(j.id == job_id)

@@ -188,3 +188,70 @@ def test_threads_sharing_a_runtime_get_one_database_migrated_once(
 def test_an_in_memory_sqlite_database_migrates() -> None:
     """``sqlite://`` has no file to lock: migrating it takes no file lock (it failed so)."""
     Database("sqlite://").migrate()
+
+
+def test_writers_on_one_sqlite_file_at_once_take_gapless_numbers_and_lose_no_seconds(
+    tmp_path: Path,
+) -> None:
+    """Eight writers, each with its own engine (as processes of a web server and embedded
+    jobs are), commit versions of one asset with "any" head and add seconds to one job at
+    the same moment: every version is made (numbers 1..8, each parented on the one
+    before), no second is lost, and the lock does not move the job's clock. Before the
+    write lock, SQLite's reads ran outside the writers' transactions: half the commits
+    failed with "version N was taken concurrently", and concurrent additions overwrote
+    each other."""
+    import threading
+    import time
+
+    url = f"sqlite:///{tmp_path / 'x.db'}"
+    first = Database(url)
+    first.migrate()
+    with first.session() as s:
+        asset_id = repo.create_asset(s, "a").id
+        job_id = repo.create_job(
+            s, request={}, request_hash="h", asset_id=asset_id, idempotency_key=None, priority=5
+        )[0].id
+    dbs = [Database(url) for _ in range(8)]
+    start = threading.Barrier(len(dbs))
+    errors: list[BaseException] = []
+
+    def write(db: Database) -> None:
+        def slow_blobs(number: int, parent: int | None) -> tuple[BlobRef, BlobRef]:
+            time.sleep(0.02)  # blob writes take time: the window the race needs
+            return _ref(2 * number), _ref(2 * number + 1)
+
+        start.wait()
+        try:
+            with db.session() as s:
+                repo.commit_version(
+                    s,
+                    asset_id=asset_id,
+                    job_id=None,
+                    write_blobs=slow_blobs,
+                    stats={},
+                    message=None,
+                )
+            with db.session() as s:
+                base = repo._lock_job(s, job_id).seconds
+                time.sleep(0.02)
+                repo.add_seconds(s, job_id, stages={"generate": 1.0}, base=base)
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(db,)) for db in dbs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    with first.session() as s:
+        versions = repo.versions(s, asset_id)
+        assert [v.number for v in versions] == list(range(1, 9))
+        assert [v.parent_id for v in versions[1:]] == [v.id for v in versions[:-1]]
+        job = repo.get_job(s, job_id)
+        assert job.stage_seconds == {"generate": 8.0}
+        clock = job.updated_at
+    with first.session() as s:
+        repo._lock_job(s, job_id)
+    with first.session() as s:
+        assert repo.get_job(s, job_id).updated_at == clock  # the reaper's clock stays
