@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import re
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from schemas.fields import Number
 
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
@@ -20,7 +23,7 @@ class BlobRef(BaseModel):
         # $ also matches before a final newline (Python's)
         json_schema_extra={"pattern": _SHA256.pattern, "minLength": 64, "maxLength": 64},
     )
-    size: int = Field(ge=0, description="content length in bytes")
+    size: Annotated[int, Number] = Field(ge=0, description="content length in bytes")
     media_type: str = Field(default="application/octet-stream")
 
     @field_validator("key")

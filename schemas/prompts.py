@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from schemas.blobs import BlobRef
+from schemas.fields import Number
 
 #: File formats a point-cloud prompt may arrive in. Meshes are sampled to a cloud.
 CLOUD_FORMATS = ("ply", "xyz", "txt", "npy", "npz")
@@ -32,7 +33,7 @@ class PointCloudPrompt(BaseModel):
     blob: BlobRef
     format: Literal["ply", "xyz", "txt", "npy", "npz", "obj", "stl", "off", "glb", "gltf"]
     filename: str | None = Field(default=None, max_length=255)
-    sample_points: int = Field(
+    sample_points: Annotated[int, Number] = Field(
         default=8192,
         ge=64,
         le=1_000_000,
@@ -59,12 +60,12 @@ class CameraSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    azimuth: float = Field(default=0.0, ge=-360.0, le=360.0)
-    elevation: float = Field(default=0.0, ge=-90.0, le=90.0)
+    azimuth: Annotated[float, Number] = Field(default=0.0, ge=-360.0, le=360.0)
+    elevation: Annotated[float, Number] = Field(default=0.0, ge=-90.0, le=90.0)
     projection: Literal["orthographic", "perspective"] = "orthographic"
-    ortho_scale: float | None = Field(default=None, gt=0.0, le=1e6)
-    fov_deg: float = Field(default=40.0, ge=1.0, le=170.0)
-    distance: float = Field(default=2.0, gt=0.0, le=1e6)
+    ortho_scale: Annotated[float, Number] | None = Field(default=None, gt=0.0, le=1e6)
+    fov_deg: Annotated[float, Number] = Field(default=40.0, ge=1.0, le=170.0)
+    distance: Annotated[float, Number] = Field(default=2.0, gt=0.0, le=1e6)
 
 
 def all_given(properties: dict[str, Any]) -> dict[str, Any]:
@@ -107,7 +108,7 @@ class ImagePrompt(BaseModel):
 
     kind: Literal["image"] = "image"
     views: list[ImageViewRef] = Field(json_schema_extra={"minItems": 1, "maxItems": MAX_VIEWS})
-    sample_points: int = Field(default=8192, ge=64, le=1_000_000)
+    sample_points: Annotated[int, Number] = Field(default=8192, ge=64, le=1_000_000)
 
     @field_validator("views")
     @classmethod
@@ -126,7 +127,7 @@ class TextPrompt(BaseModel):
     text: str = Field(  # the validator strips, then counts: the pattern says the same
         json_schema_extra={"pattern": rf"^\s*\S([\s\S]{{0,{MAX_TEXT_CHARS - 2}}}\S)?\s*$"}
     )
-    sample_points: int = Field(default=8192, ge=64, le=1_000_000)
+    sample_points: Annotated[int, Number] = Field(default=8192, ge=64, le=1_000_000)
 
     @field_validator("text")
     @classmethod

@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
+from schemas.fields import AssetName, IdempotencyKey, Message, Number
 from schemas.prompts import TAG_REQUIRED, ImagePrompt, PointCloudPrompt, Prompt, all_given
 
 #: The default pipeline: convex decomposition, then per part the hull when it is nearly
@@ -18,6 +19,7 @@ DEFAULT_GENERATOR = "auto"
 DEFAULT_PRUNE = 3.0
 Prune = Annotated[
     float,
+    Number,
     Field(
         ge=0.0,
         le=100.0,
@@ -86,7 +88,7 @@ class GenerateRequest(BaseModel):
 
     prompt: Prompt
     asset_id: uuid.UUID | None = None
-    asset_name: str | None = Field(default=None, min_length=1, max_length=200)
+    asset_name: AssetName | None = None
     segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
     segmenter_config: PluginConfig = Field(default_factory=dict)
     generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
@@ -99,12 +101,14 @@ class GenerateRequest(BaseModel):
         "text_library for text); not allowed for point-cloud prompts",
     )
     lifter_config: PluginConfig = Field(default_factory=dict)
-    batch_size: int = Field(default=8, ge=1, le=64, description="parts per generation task")
+    batch_size: Annotated[int, Number] = Field(
+        default=8, ge=1, le=64, description="parts per generation task"
+    )
     prune: Prune = DEFAULT_PRUNE
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
-    idempotency_key: str | None = Field(default=None, min_length=1, max_length=200)
-    message: str | None = Field(default=None, max_length=1000, description="version message")
+    seed: Annotated[int, Number] = Field(default=0, ge=0, le=2**31 - 1)
+    priority: Annotated[int, Number] = Field(default=5, ge=0, le=9, description="0 is most urgent")
+    idempotency_key: IdempotencyKey | None = None
+    message: Message | None = None
 
     @model_validator(mode="after")
     def _one_asset_selector(self) -> GenerateRequest:
@@ -138,7 +142,7 @@ class PartOps(BaseModel):
     remove: list[str] = Field(default_factory=list, max_length=1000)
     regenerate: list[str] = Field(default_factory=list, max_length=1000)
     generator: str | None = Field(default=None, min_length=1, max_length=64)
-    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    seed: Annotated[int, Number] | None = Field(default=None, ge=0, le=2**31 - 1)
     add: PointCloudPrompt | None = None
 
     @model_validator(mode="after")
@@ -181,31 +185,31 @@ class EditRequest(BaseModel):
     )
 
     asset_id: uuid.UUID
-    base_version: int | Literal["head"] = Field(
+    base_version: Annotated[int, Number] | Literal["head"] = Field(
         default="head", description="a number or head", json_schema_extra=_base_from_one
     )
     guidance: Guidance
-    branch: bool = False
-    explained: float = Field(
+    branch: bool = Field(default=False, strict=True)
+    explained: Annotated[float, Number] = Field(
         default=0.02,
         gt=0.0,
         le=0.5,
         description="guidance points nearer the aligned base than this fraction of the "
         "guidance's box diagonal are explained by it",
     )
-    min_residual_points: int = Field(default=48, ge=1, le=100_000)
+    min_residual_points: Annotated[int, Number] = Field(default=48, ge=1, le=100_000)
     segmenter: str = Field(default=DEFAULT_SEGMENTER, min_length=1, max_length=64)
     segmenter_config: PluginConfig = Field(default_factory=dict)
     generator: str = Field(default=DEFAULT_GENERATOR, min_length=1, max_length=64)
     generator_config: PluginConfig = Field(default_factory=dict)
     lifter: str | None = Field(default=None, min_length=1, max_length=64)
     lifter_config: PluginConfig = Field(default_factory=dict)
-    batch_size: int = Field(default=8, ge=1, le=64)
+    batch_size: Annotated[int, Number] = Field(default=8, ge=1, le=64)
     prune: Prune = DEFAULT_PRUNE
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    priority: int = Field(default=5, ge=0, le=9, description="0 is most urgent")
-    idempotency_key: str | None = Field(default=None, min_length=1, max_length=200)
-    message: str | None = Field(default=None, max_length=1000, description="version message")
+    seed: Annotated[int, Number] = Field(default=0, ge=0, le=2**31 - 1)
+    priority: Annotated[int, Number] = Field(default=5, ge=0, le=9, description="0 is most urgent")
+    idempotency_key: IdempotencyKey | None = None
+    message: Message | None = None
 
     @model_validator(mode="after")
     def _base(self) -> EditRequest:

@@ -11,12 +11,14 @@ import json
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
 
 from schemas.blobs import BlobRef
-from schemas.errors import InvalidPrompt
+from schemas.errors import InvalidPrompt, InvalidRequest
+from schemas.fields import AssetName, Message, Text
 from schemas.results import PartManifest, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import put_many
@@ -25,6 +27,18 @@ from worker.service import Runtime
 
 #: A kept part whose transform differs by more than this (any entry) counts as moved.
 MOVED_TOLERANCE = 1e-9
+
+
+def _checked(kind: Any, value: str, what: str) -> str:
+    """``value`` checked as the request models check their ``kind`` field (an asset name,
+    a version message): InvalidRequest naming ``what`` otherwise."""
+    from pydantic import TypeAdapter, ValidationError
+
+    try:
+        return str(TypeAdapter(kind).validate_python(value))
+    except ValidationError as exc:
+        problem = exc.errors()[0]["msg"].removeprefix("Value error, ")
+        raise InvalidRequest(f"{what} {value[:40]!r}: {problem}") from None
 
 
 def _utc(t: datetime) -> datetime:
@@ -87,6 +101,9 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
     limit = rt.settings.max_prompt_bytes
     if len(data) > limit:
         raise InvalidPrompt(f"{filename} is {len(data)} bytes; the limit is {limit}")
+    filename = _checked(Text, filename, "the file name")  # it names the asset and version
+    if name is not None:
+        name = _checked(AssetName, name, "the asset name")
     try:
         fmt = import_format(filename)
         if not data:
@@ -234,6 +251,8 @@ def revert(
     the new number, the head as parent, ``base_version = number`` and no job. The message
     is ``"revert to N"`` unless given.
     """
+    if message is not None:
+        message = _checked(Message, message, "the message")
     with rt.db.session() as s:
         target = repo.get_version(s, asset_id, number)
         glb = repo.blob_ref(s, target.mesh_key)

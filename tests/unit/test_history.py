@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from sqlalchemy import func, select
 
-from schemas import BlobRef, InvalidPrompt, NotFound, VersionManifest
+from schemas import BlobRef, InvalidPrompt, InvalidRequest, NotFound, VersionManifest
 from storage import repo
 from storage.blobs import put_many
 from storage.models import Asset, AssetVersion
@@ -439,3 +439,24 @@ def test_component_labels_agree_with_scipy(seed: int) -> None:
     for c in range(count):
         members = np.flatnonzero(expected == c)
         assert (labels[members] == members.min()).all()
+
+
+def test_names_and_messages_a_database_column_cannot_hold_are_refused(client: Client) -> None:
+    """As the request models refuse them (the same rules): on PostgreSQL a 300-character
+    name or a NUL was a raw DataError (a traceback, a 500); on SQLite it was stored."""
+    data = _two_boxes_obj()
+    refused = [
+        ({"name": "x" * 201}, "the asset name 'x.*at most 200 characters"),
+        ({"name": ""}, "the asset name '': .*at least 1 character"),
+        ({"name": "a\x00b"}, r"NUL character"),
+        ({"filename": "t\x00.obj"}, r"the file name .*NUL character"),
+    ]
+    for kwargs, match in refused:
+        source = {"filename": "boxes.obj", **kwargs}
+        with pytest.raises(InvalidRequest, match=match):
+            client.import_mesh(data, filename=source.pop("filename"), **source)
+    assert _versions(client) == 0
+    info = client.import_mesh(data, filename="boxes.obj", name="x" * 200)
+    with pytest.raises(InvalidRequest, match=r"the message 'v\\x00': .*NUL"):
+        client.revert(info.asset_id, 1, message="v\x00")
+    assert _versions(client) == 1

@@ -42,6 +42,7 @@ GOOD: list[tuple[type[BaseModel], dict[str, Any]]] = [
     (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "base_version": 1}),
     (EditRequest, {"asset_id": ASSET, "guidance": {"kind": "image", "views": [VIEW]},
                    "lifter": "visual_hull"}),
+    (GenerateRequest, {"prompt": CLOUD, "seed": 3.0, "prune": 2, "message": "v1 \u00e9"}),
 ]  # fmt: skip
 
 BAD: list[tuple[type[BaseModel], dict[str, Any]]] = [
@@ -65,6 +66,25 @@ BAD: list[tuple[type[BaseModel], dict[str, Any]]] = [
     (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "lifter": "visual_hull"}),
     (EditRequest, {"asset_id": ASSET, "guidance": {"kind": "parts", "remove": ["1"]},
                    "lifter_config": {"a": 1}}),
+    # JSON's types, not what lax pydantic would coerce (the schema says integer/boolean)
+    (GenerateRequest, {"prompt": CLOUD, "seed": "3"}),
+    (GenerateRequest, {"prompt": CLOUD, "priority": True}),
+    (GenerateRequest, {"prompt": CLOUD, "batch_size": "8"}),
+    (GenerateRequest, {"prompt": CLOUD, "prune": "3"}),
+    (GenerateRequest, {"prompt": {**CLOUD, "sample_points": "4096"}}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "base_version": "1"}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "base_version": True}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "branch": "yes"}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "branch": 1}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "explained": "0.02"}),
+    (PartOps, {"remove": ["0"], "seed": "7"}),
+    (ImageViewRef, {"blob": BLOB, "camera": {"azimuth": "30"}}),
+    (BlobRef, {"key": KEY, "size": "10"}),
+    # text a PostgreSQL column cannot hold
+    (GenerateRequest, {"prompt": CLOUD, "asset_name": "a\x00b"}),
+    (GenerateRequest, {"prompt": CLOUD, "idempotency_key": "k\x00"}),
+    (EditRequest, {"asset_id": ASSET, "guidance": CLOUD, "message": "v\x00"}),
+    (GenerateRequest, {"prompt": CLOUD, "asset_name": "x" * 201}),
 ]  # fmt: skip
 
 
