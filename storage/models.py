@@ -116,6 +116,8 @@ class Job(Base):
     edit: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     #: set by a cancel while the job runs; workers check it between stages and batches
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    #: embedded mode: the process (``host:pid``) whose thread runs the job; None on Celery
+    runner: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()

@@ -250,10 +250,12 @@ def create_job(
     priority: int,
     kind: str = "generate",
     base_version_id: uuid.UUID | None = None,
+    runner: str | None = None,
 ) -> tuple[Job, bool]:
     """Insert a queued job; with an idempotency key already used, return that job instead.
 
-    Returns (job, created). The same key with a different request is refused.
+    Returns (job, created). The same key with a different request is refused. ``runner``:
+    the process that runs it (embedded mode).
     """
     if idempotency_key is not None:
         existing = job_for_key(session, idempotency_key, request_hash)
@@ -268,6 +270,7 @@ def create_job(
         idempotency_key=idempotency_key,
         priority=priority,
         base_version_id=base_version_id,
+        runner=runner,
         progress=0.0,
         attempts=0,
         stage_seconds={},
@@ -471,6 +474,33 @@ def stale_jobs(session: Session, older_than: Any) -> list[Job]:
                 Job.updated_at < older_than,
             )
         ).all()
+    )
+
+
+def unfinished_runners(session: Session, host: str) -> list[tuple[uuid.UUID, str]]:
+    """(job id, runner) of the queued or running jobs that a process on ``host`` runs
+    (embedded mode records the process: ``host:pid:…``)."""
+    rows = session.execute(
+        select(Job.id, Job.runner).where(
+            Job.status.in_([JobState.queued.value, JobState.running.value]),
+            Job.runner.startswith(f"{host}:", autoescape=True),
+        )
+    ).all()
+    return [(job_id, str(runner)) for job_id, runner in rows]
+
+
+def adopt_job(session: Session, job_id: uuid.UUID, runner: str, new_runner: str) -> bool:
+    """Make ``new_runner`` the unfinished job's runner if ``runner`` still is (of several
+    processes adopting one orphaned job, one wins). Whether this one did."""
+    return bool(
+        _update_job(
+            session,
+            job_id,
+            JOBS.c.runner == runner,
+            JOBS.c.status.not_in(FINISHED),
+            runner=new_runner,
+            updated_at=utcnow(),
+        )
     )
 
 
@@ -863,7 +893,9 @@ def find_job_by_key(session: Session, idempotency_key: str) -> Job | None:
 def job_for_key(session: Session, idempotency_key: str, request_hash: str) -> Job | None:
     """The job an idempotency key names, None when the key is new; a key used for a
     different request (another ``request_hash``) is refused (InvalidRequest)."""
-    existing = find_job_by_key(session, idempotency_key)
+    existing = session.scalars(
+        select(Job).where(Job.idempotency_key == idempotency_key)
+    ).one_or_none()
     if existing is not None and existing.request_hash != request_hash:
         raise InvalidRequest(
             f"idempotency key {idempotency_key!r} was used for a different request "

@@ -377,7 +377,11 @@ class Client:
             job_id, created = known, False
         else:
             job_id, created = self._checked_insert(request, validate)
-        if not created:  # a retry of a submit that could not enqueue its job sends it now
+        if not created and self.settings.embedded:  # a retry of a job whose process ended
+            from worker.service import adopt_orphan
+
+            created = adopt_orphan(self.rt, job_id)  # this process runs it now
+        elif not created:  # a retry of a submit that could not enqueue its job sends it now
             with self.rt.db.session() as s:
                 created = repo.revive_undispatched(s, job_id)
         if created:
@@ -444,6 +448,7 @@ class Client:
                     priority=request.priority,
                     kind="edit",
                     base_version_id=base_id,
+                    runner=self._runner(),
                 )
                 return job.id, created
         with self.rt.db.session() as s:
@@ -465,12 +470,19 @@ class Client:
                 asset_id=asset_id,
                 idempotency_key=request.idempotency_key,
                 priority=request.priority,
+                runner=self._runner(),
             )
             if not created and new_asset is not None:
                 # a concurrent submit with this key committed its job (and its asset) after
                 # the lookup above: the asset made here would be left with no job
                 s.delete(new_asset)
             return job.id, created
+
+    def _runner(self) -> str | None:
+        """This process, when it runs the jobs it submits (embedded mode)."""
+        from worker.processes import this_runner
+
+        return this_runner() if self.settings.embedded else None
 
     def _app(self) -> Any:
         """This client's Celery app, made once. A broker URL whose scheme is no transport

@@ -1051,6 +1051,31 @@ def waits_on(rt: Runtime, job_id: uuid.UUID, status: str, stage: str | None) -> 
     return "finalize"
 
 
+def orphaned(session: Any) -> dict[uuid.UUID, str]:
+    """Unfinished embedded jobs whose process, on this host, has ended: job id -> runner
+    (``worker.processes``). Nothing will run them."""
+    from worker.processes import runner_alive, this_host
+
+    return {
+        job_id: runner
+        for job_id, runner in repo.unfinished_runners(session, this_host())
+        if runner_alive(runner) is False
+    }
+
+
+def adopt_orphan(rt: Runtime, job_id: uuid.UUID) -> bool:
+    """Make this process the runner of ``job_id`` if it is an orphan (its embedded process
+    ended before it finished); whether it was (then this process must run it)."""
+    from worker.processes import runner_alive, this_runner
+
+    with rt.db.session() as s:
+        job = repo.get_job(s, job_id)
+        runner = job.runner
+        if runner is None or JobState(job.status).finished or runner_alive(runner) is not False:
+            return False
+        return repo.adopt_job(s, job_id, runner, this_runner())
+
+
 def reap(
     rt: Runtime,
     stale_after_s: float | None = None,
@@ -1069,6 +1094,9 @@ def reap(
 
     A stale job that was asked to stop is canceled.
 
+    An embedded job whose process on this host has ended (:func:`orphaned`) is handled at
+    once, however recently it moved: canceled if asked to stop, else failed, saying so.
+
     Returns (job id, "requeued" | "failed" | "canceled" | "waiting" | "error: …") per job
     found."""
     from datetime import timedelta
@@ -1082,9 +1110,11 @@ def reap(
     never_started = now - timedelta(seconds=limit * rt.settings.max_attempts)
     out: list[tuple[uuid.UUID, str]] = []
     with rt.db.session() as s:
+        lost = orphaned(s)
+        found = repo.stale_jobs(s, cutoff)
+        found += [repo.get_job(s, j) for j in lost.keys() - {j.id for j in found}]
         stale = [
-            (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested)
-            for j in repo.stale_jobs(s, cutoff)
+            (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested) for j in found
         ]
     depths: dict[str, int] = {}  # messages waiting per queue, asked once per reap
     unknown: dict[str, str] = {}  # queues the broker could not count: why
@@ -1094,6 +1124,22 @@ def reap(
             with rt.db.session() as s:
                 if repo.cancel_job(s, job_id):
                     out.append((job_id, "canceled"))
+            continue
+        if job_id in lost:
+            from worker.processes import this_runner
+
+            info = ErrorInfo(
+                code=ErrorCode.internal,
+                message=f"its process ({lost[job_id]}) ended before the job finished (an "
+                "embedded job runs in the process that submitted it); submit it again, with "
+                "a new idempotency key, to run it",
+                stage=stage,
+            )
+            with rt.db.session() as s:  # unless a retry adopted it meanwhile
+                if repo.adopt_job(s, job_id, lost[job_id], this_runner()) and repo.fail_job(
+                    s, job_id, info
+                ):
+                    out.append((job_id, "failed"))
             continue
         if waiting is not None:
             queue = waits_on(rt, job_id, status, stage)

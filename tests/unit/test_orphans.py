@@ -1,0 +1,100 @@
+"""Embedded jobs whose process ended before they finished (a web server's worker
+recycled, a script killed): a retry with the same key runs the job here, and ``reap``
+ends the others at once, instead of leaving them queued or running for an hour."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from schemas import GenerateRequest, JobState
+from storage import repo
+from worker import processes
+from worker.client import Client
+from worker.config import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: submits a slow job (it keeps the process's one job thread busy), then a keyed job
+#: (still queued), prints their ids and ends without running either
+CHILD = """
+import os, sys
+from schemas import GenerateRequest
+from schemas.prompts import PointCloudPrompt
+from worker.client import Client
+
+c = Client()
+prompt = PointCloudPrompt.model_validate_json(sys.argv[1])
+slow = c.submit(GenerateRequest(prompt=prompt, segmenter="whole", generator="standin",
+                                generator_config={"seconds_per_call": 60.0}))
+keyed = c.submit(GenerateRequest(prompt=prompt, segmenter="whole", idempotency_key="req-42"))
+print(slow, keyed, flush=True)
+os._exit(0)
+"""
+
+
+def _orphans(client: Client, home: Path) -> tuple[GenerateRequest, str, str]:
+    from worker.pipeline.samples import chair, sample_surface, write_ply
+
+    cloud = client.upload_prompt(
+        write_ply(sample_surface(chair(0), 2048, seed=0)), filename="c.ply"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, cloud.model_dump_json()],
+        env={**os.environ, "MESHRAG_HOME": str(home), "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    slow, keyed = out.stdout.split()
+    request = GenerateRequest(prompt=cloud, segmenter="whole", idempotency_key="req-42")
+    return request, slow, keyed
+
+
+def test_a_retry_runs_the_job_its_ended_process_left_and_reap_ends_the_rest(
+    settings: Settings, home: Path
+) -> None:
+    client = Client(settings)
+    request, slow, keyed = _orphans(client, home)
+    with client.rt.db.session() as s:
+        runners = {str(j): r for j, r in repo.unfinished_runners(s, processes.this_host())}
+    assert set(runners) == {slow, keyed}
+    assert all(processes.runner_alive(r) is False for r in runners.values())
+
+    job = client.submit(request)  # the web backend's retry after its worker was recycled
+    assert str(job) == keyed
+    st = client.wait(job, timeout=120)
+    assert st.state is JobState.succeeded, st.error
+
+    reaped = client.reap()  # at once, not after MESHRAG_STALE_AFTER_S
+    assert [(str(j), a) for j, a in reaped] == [(slow, "failed")]
+    st = client.status(slow)
+    assert st.state is JobState.failed and st.error is not None
+    assert f"its process ({runners[slow]}) ended before the job finished" in st.error.message
+    assert client.reap() == []
+    assert client.submit(request) == job  # finished: the same job, not run again
+
+
+def test_runners_are_told_apart_by_host_pid_namespace_and_start_time() -> None:
+    me = processes.this_runner()
+    host, pid, namespace, start = me.split(":")
+    assert (host, int(pid)) == (processes.this_host(), os.getpid())
+    assert processes.runner_alive(me) is True
+    assert processes.runner_alive(f"elsewhere:{pid}:{namespace}:{start}") is None
+    if start:  # /proc: a pid that another process had before (a reboot, a wrap) is not it
+        assert processes.runner_alive(f"{host}:{pid}:{namespace}:{int(start) + 1}") is False
+        assert processes.runner_alive(f"{host}:{pid}:other-ns:{start}") is None
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)  # fmt: skip
+    gone = int(ended.stdout)
+    assert processes.runner_alive(f"{host}:{gone}:{namespace}:") is False
+
+
+@pytest.mark.parametrize("runner", ["", "garbage", "host:notapid::"])
+def test_a_runner_this_process_cannot_read_is_not_called_dead(runner: str) -> None:
+    assert processes.runner_alive(runner) is None
