@@ -98,9 +98,8 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="meshrag-profile-"))
     prompt_path = tmp / "chair.ply"
     prompt_path.write_bytes(write_ply(sample_surface(chair(0), 8192, seed=0)))
-    with bench_env(tmp, 13, "profile") as env:
-        env.pop("MESHRAG_BROKER_URL")  # submit without dispatching: the steps run here
-        env.pop("MESHRAG_RESULT_BACKEND")
+    # no broker: submit does not dispatch, the steps run here (and no Redis is needed)
+    with bench_env(tmp, None, "profile") as env:
         env["MESHRAG_CROSS_JOB"] = "1"  # as a distributed GPU worker runs
         settings = Settings.from_env(env)
         rt = service.Runtime(settings)

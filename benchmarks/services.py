@@ -17,16 +17,17 @@ REDIS_BASE = os.environ.get("MESHRAG_TEST_REDIS", "redis://127.0.0.1:6379")
 
 
 @contextmanager
-def bench_env(tmp: Path, redis_db: int, name: str) -> Iterator[dict[str, str]]:
+def bench_env(tmp: Path, redis_db: int | None, name: str) -> Iterator[dict[str, str]]:
     """The env for workers and clients of one benchmark run: its own database
-    ``meshrag_<name>_<random>``, Redis database ``redis_db`` (flushed before and after),
-    home and blobs under ``tmp``."""
+    ``meshrag_<name>_<random>``, Redis database ``redis_db`` (flushed before and after;
+    None: no broker, Redis untouched), home and blobs under ``tmp``."""
     import redis
     from sqlalchemy import create_engine, text
 
     broker = f"{REDIS_BASE}/{redis_db}"
-    r = redis.Redis.from_url(broker)
-    r.flushdb()
+    r = redis.Redis.from_url(broker) if redis_db is not None else None
+    if r is not None:
+        r.flushdb()
     dbname = f"meshrag_{name}_{uuid.uuid4().hex[:8]}"
     admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
     with admin.connect() as c:
@@ -37,8 +38,7 @@ def bench_env(tmp: Path, redis_db: int, name: str) -> Iterator[dict[str, str]]:
             "MESHRAG_HOME": str(tmp / "home"),
             "MESHRAG_BLOB_URL": str(tmp / "blobs"),
             "MESHRAG_DATABASE_URL": PG_ADMIN.rsplit("/", 1)[0] + f"/{dbname}",
-            "MESHRAG_BROKER_URL": broker,
-            "MESHRAG_RESULT_BACKEND": broker,
+            **({"MESHRAG_BROKER_URL": broker, "MESHRAG_RESULT_BACKEND": broker} if r else {}),
             "PYTHONPATH": str(ROOT),
             "PYTHONUNBUFFERED": "1",
         }
@@ -49,4 +49,5 @@ def bench_env(tmp: Path, redis_db: int, name: str) -> Iterator[dict[str, str]]:
         with admin.connect() as c:
             c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)'))
         admin.dispose()
-        r.flushdb()
+        if r is not None:
+            r.flushdb()

@@ -13,6 +13,7 @@ from celery import Celery
 from kombu import Queue
 
 from worker.config import ConfigError, Settings
+from worker.ops import PRIORITY_STEPS
 
 QUEUES = ("front", "gpu", "finalize")
 #: The longest a task may run; the broker's visibility timeout must stay above it, or a
@@ -76,7 +77,7 @@ def make_app(settings: Settings | None = None) -> Celery:
             "unacked_restore_interval": min(10.0, max(1.0, visibility / 2)),
             "unacked_restore_throttle": 1,
             "queue_order_strategy": "priority",
-            "priority_steps": list(range(10)),
+            "priority_steps": list(PRIORITY_STEPS),  # worker.ops counts these lists
             "socket_connect_timeout": 5,
             # a broker that accepts connections but never answers: fail within seconds
             # (`health`, submit) instead of waiting forever on a read

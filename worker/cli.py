@@ -951,7 +951,8 @@ def parser() -> argparse.ArgumentParser:
         "--explained",
         type=float,
         default=0.02,
-        help="guidance points nearer the base than this share of its box diagonal count as kept",
+        help="guidance points nearer the aligned base than this share of the guidance's box "
+        "diagonal are explained by it (not generated)",
     )
     p.add_argument("--segmenter", default=DEFAULT_SEGMENTER)
     p.add_argument("--generator", default=DEFAULT_GENERATOR)
@@ -1147,36 +1148,38 @@ def _validation_message(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
+def _refused(args: argparse.Namespace, exc: MeshragError) -> int:
+    """Say why on stderr (and, with ``--json``, as ``{"error": …}`` on stdout); the exit
+    code: 75 for Unavailable (the same command may work later), else 2."""
+    label = "configuration" if isinstance(exc, ConfigError) else exc.code.value
+    print(f"meshrag: {label}: {exc.message}", file=sys.stderr)
+    if getattr(args, "json", False):  # a script reading stdout learns why, too
+        error = exc.info().model_dump(mode="json")
+        if isinstance(exc, Unavailable) and exc.job_id is not None:
+            error["job"] = str(exc.job_id)  # the job kept for a retry with its key
+        with contextlib.suppress(BrokenPipeError):
+            print(json.dumps({"error": error}))
+    return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return int(args.func(args))
     except MeshragError as exc:
-        print(f"meshrag: {exc.code.value}: {exc.message}", file=sys.stderr)
-        if getattr(args, "json", False):  # a script reading stdout learns why, too
-            error = exc.info().model_dump(mode="json")
-            if isinstance(exc, Unavailable) and exc.job_id is not None:
-                error["job"] = str(exc.job_id)  # the job kept for a retry with its key
-            with contextlib.suppress(BrokenPipeError):
-                print(json.dumps({"error": error}))
-        # Unavailable is temporary: the same command may work later
-        return EXIT_TEMPFAIL if isinstance(exc, Unavailable) else 2
+        return _refused(args, exc)
     except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
-        from worker.client import database_unavailable
+        from worker.client import database_refused, database_unavailable
 
-        away = database_unavailable(exc)
-        if away is None:  # a schema or permission problem: as itself
+        # down or unreachable (temporary, not the job's failure), or refusing the URL
+        said = database_unavailable(exc) or database_refused(exc)
+        if said is None:  # a schema problem: as itself
             raise
-        # the database is down or unreachable: temporary, and not the job's failure
-        print(f"meshrag: {away.code.value}: {away.message}", file=sys.stderr)
-        return EXIT_TEMPFAIL
+        return _refused(args, said)
     except BrokenPipeError:  # `meshrag history … | head` closed the pipe: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail
         return 128 + signal.SIGPIPE
-    except ConfigError as exc:
-        print(f"meshrag: configuration: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:  # waiting (status --wait …): a distributed job runs on
         print("meshrag: interrupted", file=sys.stderr)
         return 130

@@ -108,7 +108,31 @@ def database_away(exc: BaseException) -> bool:
     if isinstance(exc.orig, sqlite3.Error):
         text = str(exc.orig).lower()
         return any(m in text for m in ("locked", "busy", "unable to open", "disk i/o"))
-    return True
+    return database_refused(exc) is None
+
+
+#: what PostgreSQL says when it answered and refused us: the URL names a database or role
+#: that does not exist, or credentials it does not accept (a deployment to fix, not a wait)
+_REFUSALS = (
+    "does not exist",
+    "password authentication failed",
+    "no pg_hba.conf entry",
+    "authentication failed",
+    "permission denied",
+)
+
+
+def database_refused(exc: BaseException) -> ConfigError | None:
+    """The ConfigError a SQLAlchemy error means when the database server answered and
+    refused the connection (:data:`_REFUSALS`): ``MESHRAG_DATABASE_URL`` must change;
+    None for any other error."""
+    if not isinstance(exc, OperationalError):
+        return None
+    text = str(exc.orig if exc.orig is not None else exc)
+    if not any(r in text for r in _REFUSALS):
+        return None
+    first = next((line for line in text.splitlines() if "FATAL" in line), text.splitlines()[0])
+    return ConfigError(f"MESHRAG_DATABASE_URL: the database refused us: {first.strip()}")
 
 
 def database_unavailable(exc: BaseException) -> Unavailable | None:
@@ -132,7 +156,7 @@ def _answers(method: F) -> F:
         try:
             return method(*args, **kwargs)
         except (OperationalError, InterfaceError) as exc:
-            away = database_unavailable(exc)
+            away = database_unavailable(exc) or database_refused(exc)
             if away is None:
                 raise
             raise away from exc
@@ -220,7 +244,7 @@ class Client:
         from worker.pipeline.lift.images import ImageLimits, read_image
 
         try:
-            read_image(data, ImageLimits(max_bytes=self.settings.max_prompt_bytes), name=name)
+            read_image(data, ImageLimits.within(self.settings.max_prompt_bytes), name=name)
         except ValueError as exc:
             raise InvalidPrompt(str(exc)) from exc
 

@@ -29,6 +29,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from schemas.errors import MeshragError
+
 #: a prompt needs this many points (the default of ``worker.pipeline.io.CloudLimits``)
 MIN_PROMPT_POINTS = 64
 
@@ -39,8 +41,10 @@ def _default_home() -> Path:
     return Path(user_data_dir("meshrag", appauthor=False))
 
 
-class ConfigError(ValueError):
-    """A ``MESHRAG_*`` environment variable that cannot be used; the message names it."""
+class ConfigError(MeshragError, ValueError):
+    """A ``MESHRAG_*`` environment variable that cannot be used; the message names it.
+    A deliberate error like the others (code ``internal``: for a web backend, a 500 its
+    operators must fix), and a ValueError, as it always was."""
 
 
 def _number(env: dict[str, str], name: str, default: float, kind: type = float) -> float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -29,9 +30,20 @@ def job_context(job_id: str) -> Iterator[None]:
         current_job.reset(token)
 
 
+#: a Celery task id names its job: ``<job uuid>.<step>.<random>`` (``worker.app.task_id``)
+_TASK_ID = re.compile(r"\b([0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12})\.\w+\.")
+
+
 class JobFilter(logging.Filter):
+    """Sets ``record.job``: the job in hand (:func:`job_context`), else the job whose task
+    id the message names (Celery's own "Task meshrag.plan[<task id>] received" lines)."""
+
     def filter(self, record: logging.LogRecord) -> bool:
-        record.job = current_job.get()
+        job = current_job.get()
+        if job is None and record.name.startswith("celery"):
+            found = _TASK_ID.search(record.getMessage())
+            job = found.group(1) if found else None
+        record.job = job
         return True
 
 

@@ -16,8 +16,15 @@ from typing import Any
 log = logging.getLogger("meshrag.ops")
 
 QUEUES = ("front", "gpu", "finalize")
-# Celery's Redis transport keeps one list per priority step: "gpu", "gpu\x06\x163", …
+# Celery's Redis transport keeps one list per priority step: "gpu" (priority 0),
+# "gpu\x06\x161", …, "gpu\x06\x169" (the broker's priority_steps, worker.app)
 _PRIORITY_SEP = "\x06\x16"
+PRIORITY_STEPS = tuple(range(10))
+
+
+def priority_lists(queue: str) -> list[str]:
+    """The Redis lists that hold ``queue``'s messages, one per priority step."""
+    return [queue if p == 0 else f"{queue}{_PRIORITY_SEP}{p}" for p in PRIORITY_STEPS]
 
 
 def _check(name: str, fn: Callable[[], Any]) -> dict[str, Any]:
@@ -40,11 +47,14 @@ def queue_depths(broker_url: str, queues: tuple[str, ...] = QUEUES) -> dict[str,
     import redis
 
     r = redis.Redis.from_url(broker_url, socket_timeout=3)
-    out = {}
+    # the lists' names are known: LLEN each, in one round trip (a SCAN for them walks the
+    # whole database, which the result keys fill: seconds after a day of traffic)
+    pipe = r.pipeline(transaction=False)
     for q in queues:
-        keys = [q, *(k.decode() for k in r.scan_iter(match=f"{q}{_PRIORITY_SEP}*"))]
-        out[q] = int(sum(r.llen(k) for k in keys))
-    return out
+        for name in priority_lists(q):
+            pipe.llen(name)
+    lengths = iter(pipe.execute())
+    return {q: int(sum(next(lengths) for _ in PRIORITY_STEPS)) for q in queues}
 
 
 def health(rt: Any, *, timeout: float = 3.0) -> dict[str, Any]:

@@ -314,7 +314,7 @@ def _lift(
     from worker.pipeline.stages import prepare_cloud
 
     lifter = lifter_for(prompt.kind, lifter_name).name
-    limits = ImageLimits(max_bytes=rt.settings.max_prompt_bytes)
+    limits = ImageLimits.within(rt.settings.max_prompt_bytes)
     try:
         lifted = lift(prompt, lifter, lifter_config, seed, images, limits)
     except ValueError as exc:

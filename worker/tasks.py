@@ -185,11 +185,11 @@ def _or_fail(
         with job_context(job_id):
             return True, call(rt, jid)
     except Exception as exc:
-        _retry_transient(task, exc)
-        with job_context(job_id):
+        with job_context(job_id):  # the retry warning and the traceback name the job too
+            _retry_transient(task, exc)
             service.fail(rt, jid, exc)
-        if not isinstance(exc, MeshragError):
-            log.exception("%s failed for job %s", what, job_id)
+            if not isinstance(exc, MeshragError):
+                log.exception("%s failed for job %s", what, job_id)
         return False, None
 
 
@@ -229,8 +229,8 @@ def generate_parts(self: Any, job_id: str, batch: int) -> dict[str, Any]:
         with job_context(job_id):
             return service.generate_batch(runtime(), uuid.UUID(job_id), batch, started=started)
     except Exception as exc:
-        _retry_transient(self, exc)
         with job_context(job_id):
+            _retry_transient(self, exc)
             service.fail(runtime(), uuid.UUID(job_id), exc)
         raise
 

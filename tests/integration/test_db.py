@@ -223,3 +223,30 @@ def test_a_batch_that_waited_for_its_job_lock_sees_the_parts_as_they_are_now(
         assert seen == ["done"] * 4
     finally:
         database.dispose()
+
+
+def test_a_database_that_does_not_exist_is_a_configuration_error_not_unavailable(
+    pg_url: str, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """PostgreSQL answered and refused (no such database): exit 2 naming
+    MESHRAG_DATABASE_URL, not 75 ("try again later", which never helps), and the client
+    raises a MeshragError a web backend maps to a 500."""
+    import json
+    import uuid
+
+    from schemas.errors import MeshragError
+    from worker.cli import main
+    from worker.client import Client
+    from worker.config import ConfigError, Settings
+
+    missing = pg_url.rsplit("/", 1)[0] + f"/meshrag_missing_{uuid.uuid4().hex[:8]}"
+    monkeypatch.delenv("MESHRAG_BROKER_URL", raising=False)
+    monkeypatch.setenv("MESHRAG_HOME", str(tmp_path))
+    monkeypatch.setenv("MESHRAG_DATABASE_URL", missing)
+    assert main(["history", str(uuid.uuid4()), "--json"]) == 2
+    out, err = capsys.readouterr()
+    assert err.startswith("meshrag: configuration: MESHRAG_DATABASE_URL: the database refused")
+    assert "does not exist" in json.loads(out)["error"]["message"]
+    with pytest.raises(ConfigError, match="does not exist") as refused:
+        Client(Settings.from_env()).history(uuid.uuid4())
+    assert isinstance(refused.value, MeshragError)

@@ -340,15 +340,27 @@ def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
         assert s.query(AssetVersion).filter_by(job_id=second).count() == 0
 
 
-def test_waiting_counts_a_queues_messages_over_priorities(dclient: Client) -> None:
-    """What the reaper asks the broker before it calls a job lost: messages of every
-    priority waiting in its queue (none for a queue Redis has dropped)."""
+def test_waiting_counts_a_queues_messages_over_priorities(
+    dclient: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What the reaper, health and metrics ask the broker: messages of every priority
+    waiting in the queue (none for a queue Redis has dropped), read from the priority
+    lists by name. No SCAN: it walks the whole database, which a day of result keys fills
+    (7 s per health check, measured with 142k keys)."""
+    import redis
+
     queue = f"nobody-{uuid.uuid4().hex[:8]}"
     assert dclient.waiting(queue) == 0
-    assert dclient._celery is not None
-    for priority in (0, 3, 9):
-        dclient._celery.send_task("meshrag.none", queue=queue, priority=priority)
-    assert dclient.waiting(queue) == 3
-    with dclient._celery.connection_for_write() as conn:
+    app = dclient._app()
+    for priority in (0, 3, 5, 9):
+        app.send_task("meshrag.none", queue=queue, priority=priority)
+
+    def no_scan(*args: object, **kwargs: object) -> None:
+        raise AssertionError("queue depths must not SCAN the broker's database")
+
+    monkeypatch.setattr(redis.Redis, "scan_iter", no_scan)
+    monkeypatch.setattr(redis.Redis, "scan", no_scan)
+    assert dclient.waiting(queue) == 4
+    with app.connection_for_write() as conn:
         conn.default_channel.queue_purge(queue)
     assert dclient.waiting(queue) == 0

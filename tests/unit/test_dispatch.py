@@ -274,7 +274,9 @@ def test_a_database_error_is_unavailable_only_when_the_database_did_not_answer()
 
     from sqlalchemy.exc import InterfaceError, OperationalError
 
-    from worker.client import database_away
+    from schemas.errors import MeshragError
+    from worker.client import database_away, database_refused
+    from worker.config import ConfigError
 
     def sqlite(message: str) -> OperationalError:
         return OperationalError("SELECT 1", {}, sqlite3.OperationalError(message))
@@ -286,3 +288,15 @@ def test_a_database_error_is_unavailable_only_when_the_database_did_not_answer()
     assert database_away(OperationalError("SELECT 1", {}, OSError("connection refused")))
     assert database_away(InterfaceError("SELECT 1", {}, OSError("closed")))
     assert not database_away(ValueError("not a database error"))
+    # PostgreSQL answered and refused: the URL must change, waiting will not help
+    for reason in ('database "x" does not exist', 'role "nobody" does not exist',
+                   'password authentication failed for user "u"'):  # fmt: skip
+        refused = OperationalError(
+            "", {}, OSError(f"connection failed: connection to server failed: FATAL:  {reason}")
+        )
+        assert not database_away(refused)
+        config = database_refused(refused)
+        assert isinstance(config, ConfigError) and isinstance(config, MeshragError)
+        said = f"connection failed: connection to server failed: FATAL:  {reason}"
+        assert str(config) == f"MESHRAG_DATABASE_URL: the database refused us: {said}"
+    assert database_refused(OperationalError("", {}, OSError("Connection refused"))) is None

@@ -154,3 +154,19 @@ def test_a_text_no_template_matches_is_refused_at_submit(client: Client) -> None
     with pytest.raises(InvalidPrompt, match="no template of the text library matches"):
         client.submit(GenerateRequest(prompt=client.text_prompt("zzzz qqqq")))
     assert _jobs(client) == before
+
+
+def test_an_image_over_32_mib_is_refused_whatever_the_prompt_limit(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The image limit is 32 MiB as the README says; MESHRAG_MAX_PROMPT_MB (512 by
+    default) only lowers it. It used to replace it, so a 33 MiB image was taken."""
+    from worker.config import Settings
+
+    big = b"\x89PNG\r\n\x1a\n" + bytes(33 * 1024 * 1024)
+    with pytest.raises(InvalidPrompt, match=r"big.png is 33.0 MiB; the limit is 32 MiB"):
+        client.upload_image(big, filename="big.png")
+    monkeypatch.setenv("MESHRAG_MAX_PROMPT_MB", "1")
+    small = Client(Settings.from_env())
+    with pytest.raises(InvalidPrompt, match=r"the limit is 1 MiB"):
+        small.upload_image(b"\x89PNG\r\n\x1a\n" + bytes(2 * 1024 * 1024), filename="b.png")

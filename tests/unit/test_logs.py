@@ -68,3 +68,56 @@ def test_celery_handlers_write_json_too(monkeypatch: pytest.MonkeyPatch) -> None
     before = plain.handlers[0].formatter
     _job_logs(logger=plain)
     assert plain.handlers[0].formatter is before  # text: Celery's own format is kept
+
+
+def test_celerys_task_lines_and_retry_warnings_name_the_job(
+    monkeypatch: pytest.MonkeyPatch, home: object
+) -> None:
+    """Celery's "Task …[<task id>] received" lines carry the job its task id names (ids are
+    ``<job>.<step>.<random>``), and a task's retry warning carries its job: both had
+    ``"job": null``, so a collector filtering on the field missed them."""
+    import uuid
+
+    from sqlalchemy.exc import OperationalError
+
+    from worker import tasks
+    from worker.app import task_id
+
+    job = str(uuid.uuid4())
+    out = io.StringIO()
+    celery_root = logging.Logger("root-for-test")
+    celery_root.addHandler(logging.StreamHandler(out))
+    monkeypatch.setenv("MESHRAG_LOG_FORMAT", "json")
+    tasks._job_logs(logger=celery_root)
+    celery_root.handle(
+        logging.LogRecord(
+            "celery.worker.strategy", logging.INFO, __file__, 1,
+            "Task %s[%s] received", ("meshrag.plan", task_id(uuid.UUID(job), "plan")), None,
+        )
+    )  # fmt: skip
+    celery_root.handle(
+        logging.LogRecord("celery.app.trace", logging.INFO, __file__, 1, "no id", None, None)
+    )
+    received, other = (json.loads(line) for line in out.getvalue().splitlines())
+    assert received["job"] == job and other["job"] is None
+
+    mine = io.StringIO()
+    configure("json", mine)
+
+    class Task:
+        name = "meshrag.plan"
+
+        class request:  # Celery's attribute name
+            retries = 0
+
+        @staticmethod
+        def retry(**_: object) -> Exception:
+            return RuntimeError("retry sent")
+
+    def blip(rt: object, jid: object) -> None:
+        raise OperationalError("SELECT 1", {}, OSError("connection refused"))
+
+    with pytest.raises(RuntimeError, match="retry sent"):
+        tasks._or_fail(Task(), job, "plan", blip)
+    warning = json.loads(mine.getvalue().splitlines()[0])
+    assert "transient OperationalError, retry 1" in warning["msg"] and warning["job"] == job

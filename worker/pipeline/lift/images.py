@@ -38,6 +38,12 @@ class ImageLimits:
     max_pixels: int = 4096 * 4096
     max_side: int = 8192
 
+    @classmethod
+    def within(cls, max_prompt_bytes: int) -> ImageLimits:
+        """The default limits, the bytes capped also by ``MESHRAG_MAX_PROMPT_MB`` (a
+        smaller prompt limit lowers the image limit; a larger one does not raise it)."""
+        return cls(max_bytes=min(cls.max_bytes, max_prompt_bytes))
+
 
 def sniff_format(data: bytes) -> str | None:
     """'png', 'jpeg' or 'webp' from the magic bytes, else None."""
