@@ -444,9 +444,11 @@ def request_cancel(session: Session, job_id: uuid.UUID) -> str:
 
 
 def _end_job(session: Session, job_id: uuid.UUID, state: JobState, **values: Any) -> bool:
-    """Move the job to a finished ``state`` unless it already finished; whether it moved."""
+    """Move the job to a finished ``state`` unless it already finished; whether it moved.
+    A job that ends without succeeding leaves no part ``pending``: those nobody took are
+    marked failed (not generated), so no listing or claim has to step over them."""
     now = utcnow()
-    return bool(
+    moved = bool(
         _update_job(
             session,
             job_id,
@@ -457,6 +459,17 @@ def _end_job(session: Session, job_id: uuid.UUID, state: JobState, **values: Any
             **values,
         )
     )
+    if moved and state is not JobState.succeeded:
+        p = PARTS.c
+        session.execute(
+            update(PARTS)
+            .where(p.job_id == job_id, p.status == "pending")
+            .values(
+                status="failed", error=f"not generated: the job was {state.value}", updated_at=now
+            )
+        )
+        _expire_loaded(session, Part)
+    return moved
 
 
 def cancel_job(session: Session, job_id: uuid.UUID) -> bool:

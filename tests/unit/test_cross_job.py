@@ -128,8 +128,12 @@ def test_canceled_and_finished_jobs_parts_are_not_taken(client: Client, tmp_path
         repo.fail_job(s, jobs[2], service.error_info(ValueError("gone"), "generate"))
     service.generate_batch(rt, jobs[0], 0, fill=True)
     with rt.db.session() as s:
-        for job in jobs[1:]:
-            assert {p.status for p in repo.parts_of(s, job)} == {"pending"}
+        # asked to stop (still running until its worker sees it): left pending, not taken
+        assert {p.status for p in repo.parts_of(s, jobs[1])} == {"pending"}
+        # ended: its parts were marked not generated, and none was taken
+        assert {(p.status, p.mesh_key, p.error) for p in repo.parts_of(s, jobs[2])} == {
+            ("failed", None, "not generated: the job was failed")
+        }
 
 
 def _hold(rt: Runtime, job: uuid.UUID, age_s: float) -> uuid.UUID:

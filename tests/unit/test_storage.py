@@ -255,3 +255,40 @@ def test_writers_on_one_sqlite_file_at_once_take_gapless_numbers_and_lose_no_sec
         repo._lock_job(s, job_id)
     with first.session() as s:
         assert repo.get_job(s, job_id).updated_at == clock  # the reaper's clock stays
+
+
+@pytest.mark.parametrize("end", ["cancel", "fail"])
+def test_a_job_that_ends_unsucceeded_leaves_no_part_pending(db: Database, end: str) -> None:
+    """Its pending parts are marked failed (not generated); a part a worker holds is left
+    to that worker. They stayed pending for ever (112 rows after an hour of cancels)."""
+    with db.session() as s:
+        job_id = repo.create_job(
+            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=5
+        )[0].id
+        repo.record_blobs(s, [_ref(1)])
+        rows = [
+            {"index": i, "batch": 0, "segment": i, "point_count": 10, "points_key": _ref(1).key,
+             "pool": "p", "seed": i}
+            for i in range(3)
+        ]  # fmt: skip
+        repo.add_parts(s, job_id, rows)
+    with db.session() as s:
+        repo.start_stage(s, job_id, "generate")
+        claimed = repo.claim_parts(
+            s, job_id=job_id, batch=0, pool="p", limit=1, claim=uuid.uuid4(), worker="w",
+            lease_cutoff=repo.utcnow(), fill=False,
+        )  # fmt: skip
+        assert [c.index for c in claimed] == [0]
+    with db.session() as s:
+        if end == "cancel":
+            assert repo.cancel_job(s, job_id)
+        else:
+            assert repo.fail_job(s, job_id, ErrorInfo(code=ErrorCode.internal, message="x"))
+    with db.session() as s:
+        parts = {p.index: (p.status, p.error) for p in repo.parts_of(s, job_id)}
+    state = "canceled" if end == "cancel" else "failed"
+    assert parts == {
+        0: ("claimed", None),
+        1: ("failed", f"not generated: the job was {state}"),
+        2: ("failed", f"not generated: the job was {state}"),
+    }
