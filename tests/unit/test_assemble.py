@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from worker.pipeline.assemble import mesh_from_bytes, mesh_to_ply
+from worker.pipeline.assemble import export_scene, mesh_from_bytes, mesh_to_ply
 from worker.pipeline.types import MeshData
 
 
@@ -55,3 +55,54 @@ def test_truncated_and_corrupt_part_ply_are_refused() -> None:
         mesh_from_bytes(bytes(bad))
     with pytest.raises(ValueError, match="refer to vertices"):
         mesh_to_ply(MeshData(np.zeros((3, 3)), np.array([[0, 1, 3]])))
+
+
+def _world(glb: bytes) -> dict[str, np.ndarray]:
+    """Each mesh node's vertices in the world frame (float64), by node name."""
+    scene = trimesh.load(io.BytesIO(glb), file_type="glb", process=False)
+    out = {}
+    for node in scene.graph.nodes_geometry:
+        pose, geometry = scene.graph[node]
+        out[node] = trimesh.transform_points(scene.geometry[geometry].vertices, pose)
+    return out
+
+
+def _placed_parts(offset: float) -> list[MeshData]:
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    box = trimesh.creation.box().apply_translation([3.0, 0.0, 0.0])
+    return [
+        MeshData(np.asarray(m.vertices) + offset, np.asarray(m.faces, np.int64))
+        for m in (sphere, box)
+    ]
+
+
+@pytest.mark.parametrize("offset", [0.0, 5e6, 1e9, -7e11])
+def test_glb_keeps_world_coordinates_far_from_the_origin(offset: float) -> None:
+    """GLB vertices are 32-bit floats: baked in at 1e9 a box collapsed, at 5e6 a sphere
+    was blocky. Stored around the scene's centre, with the offset in the node matrices."""
+    parts = _placed_parts(offset)
+    world = _world(export_scene(parts))
+    assert sorted(world) == ["part_000", "part_001"]
+    for i, part in enumerate(parts):
+        np.testing.assert_allclose(world[f"part_{i:03d}"], part.vertices, rtol=0, atol=1e-6)
+
+
+def test_glb_near_the_origin_loads_as_before() -> None:
+    parts = _placed_parts(0.0)
+    scene = trimesh.load(io.BytesIO(export_scene(parts)), file_type="glb", process=False)
+    assert sorted(scene.graph.nodes_geometry) == ["part_000", "part_001"]
+    flat = scene.to_geometry()
+    everything = np.concatenate([p.vertices for p in parts])
+    np.testing.assert_allclose(flat.bounds, [everything.min(0), everything.max(0)], atol=1e-5)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply"])
+def test_obj_and_ply_exports_keep_world_coordinates(fmt: str) -> None:
+    parts = _placed_parts(1e9)
+    flat = trimesh.load(io.BytesIO(export_scene(parts, fmt)), file_type=fmt, process=False)
+    everything = np.concatenate([p.vertices for p in parts])
+    assert len(flat.faces) == sum(p.n_faces for p in parts)
+    np.testing.assert_allclose(flat.bounds, [everything.min(0), everything.max(0)], atol=1e-6)
+    np.testing.assert_allclose(
+        flat.area, sum(float(trimesh.Trimesh(p.vertices, p.faces).area) for p in parts), rtol=1e-9
+    )

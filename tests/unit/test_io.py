@@ -673,3 +673,173 @@ def test_ascii_ply_digit_separator_is_not_a_number() -> None:
     bad = head + "end_header\n" + " ".join(["1_0", *first.split()[1:]]) + "\n" + others
     with pytest.raises(InvalidPrompt, match="ascii PLY body: '1_0' is not a number"):
         read_prompt(bad.encode(), "ply")
+
+
+# --------------------------------------------------------------------------- audit fixes
+
+
+def _mesh_text(fmt: str, vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> bytes:
+    """An OBJ or OFF written by hand with every float64 digit (trimesh's writers round)."""
+    rows = [" ".join(repr(float(c)) for c in v) for v in vertices]
+    if fmt == "obj":
+        lines = [f"v {r}" for r in rows] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    else:
+        lines = ["OFF", f"{len(vertices)} {len(faces)} 0", *rows]
+        lines += [f"3 {a} {b} {c}" for a, b, c in faces]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _box_mesh(fmt: str, scale: float, offset: float) -> bytes:
+    """A 1 × 1 × 1 box scaled by ``scale`` and moved by ``offset`` along every axis."""
+    box = trimesh.creation.box()
+    vertices = np.asarray(box.vertices) * scale + offset
+    faces = np.asarray(box.faces, np.int64)
+    if fmt in ("obj", "off"):
+        return _mesh_text(fmt, vertices, faces)
+    data = trimesh.Trimesh(vertices, faces, process=False).export(file_type=fmt)
+    return data.encode() if isinstance(data, str) else data
+
+
+@pytest.mark.parametrize(
+    "fmt, scale, offset",
+    [
+        ("obj", 2e11, 0.0),
+        ("obj", 9e11, 0.0),
+        ("obj", 1.0, 5e11),
+        ("obj", 2e11, 4e11),
+        ("off", 2e11, -4e11),
+        ("stl", 2e11, 0.0),
+        ("glb", 1e12, 0.0),
+    ],
+)
+def test_mesh_with_huge_coordinates_is_sampled_up_to_the_bound(
+    fmt: str, scale: float, offset: float
+) -> None:
+    """trimesh's vertex merge rounds coordinates × 1e8 into int64: beyond ~9.2e10 that
+    overflowed, merged every vertex into one and the mesh was refused as having no area."""
+    cloud = read_prompt(_box_mesh(fmt, scale, offset), fmt, sample_points=600)
+    local = (cloud.points - offset) / scale  # on the unit box's surface
+    np.testing.assert_allclose(np.abs(local).max(axis=1), 0.5, atol=1e-6)
+    assert cloud.normals is not None
+    np.testing.assert_allclose(np.abs(cloud.normals).max(axis=1), 1.0, atol=1e-9)
+
+
+def test_mesh_beyond_the_bound_is_refused_naming_the_bound() -> None:
+    with pytest.raises(InvalidPrompt, match=r"obj mesh has 12 coordinates beyond ±1e\+12"):
+        read_prompt(_box_mesh("obj", 2e12, 5e11), "obj")
+    with pytest.raises(InvalidPrompt, match=r"ply mesh has 24 coordinates beyond ±1e\+12"):
+        box = trimesh.creation.box()
+        data = _ply(np.asarray(box.vertices) * 3e12, dtype="double", faces=box.faces)
+        read_prompt(data, "ply")
+
+
+@pytest.mark.parametrize(
+    "what, points",
+    [
+        ("64 points, 2 distinct", np.repeat([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]], 32, axis=0)),
+        ("20,000 copies and 1 outlier", np.vstack([np.zeros((20_000, 3)), [[1.0, 1.0, 1.0]]])),
+        ("1,000 on a line", np.linspace(0.0, 1.0, 1000)[:, None] * [1.0, 2.0, 3.0]),
+        (
+            "a line at UTM-like coordinates",
+            np.linspace(0.0, 10.0, 500)[:, None] * [0.6, 0.8, 0.0] + [5e5, 5e6, 100.0],
+        ),
+    ],
+)
+def test_collinear_cloud_is_refused_at_validation(what: str, points: NDArray[np.float64]) -> None:
+    """These passed the count and box checks and then failed inside the job."""
+    buffer = io.BytesIO()
+    np.save(buffer, points)
+    with pytest.raises(InvalidPrompt, match=r"degenerate prompt: its \d+ points lie on one line"):
+        read_prompt(buffer.getvalue(), "npy")
+
+
+def test_planar_and_barely_non_collinear_clouds_are_accepted() -> None:
+    grid = np.random.default_rng(0).uniform(size=(500, 2))
+    for plane in (np.c_[grid, np.zeros(500)], np.c_[grid, grid @ [0.3, -2.0]] + 1e4):
+        assert validate_cloud(PointCloud(plane), CloudLimits()).points.shape == (500, 3)
+    three = np.repeat([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1e-3, 0.0]], 30, axis=0)
+    assert len(validate_cloud(PointCloud(three), CloudLimits())) == 90
+
+
+def test_ascii_ply_rows_must_each_have_the_header_width() -> None:
+    """Row 0 one value too many and row 1 one too few: the total matches, the rows do not."""
+    points, _ = _cloud()
+    head, _, body = _ply(points).decode().partition("end_header\n")
+    rows = body.splitlines()
+    moved = rows[1].split()
+    rows[0] += " " + moved[0]
+    rows[1] = " ".join(moved[1:])
+    with pytest.raises(InvalidPrompt, match="PLY vertex 0 is malformed"):
+        read_prompt((head + "end_header\n" + "\n".join(rows) + "\n").encode(), "ply")
+    box = trimesh.creation.box()
+    head, _, body = (
+        _ply(np.asarray(box.vertices), faces=box.faces).decode().partition("end_header\n")
+    )
+    rows = body.splitlines()
+    rows[8] += " 3"  # face 0 takes the count of face 1
+    rows[9] = rows[9].split(" ", 1)[1]
+    with pytest.raises(InvalidPrompt, match="PLY face 0 is malformed"):
+        read_prompt((head + "end_header\n" + "\n".join(rows) + "\n").encode(), "ply")
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+def test_ply_comment_mentioning_end_header_is_a_comment(fmt: str) -> None:
+    points, normals = _cloud()
+    data = _ply(points, normals, fmt=fmt, dtype="double")
+    data = data.replace(b"comment written", b"comment written before end_header was added\ncomment")
+    cloud = read_prompt(data, "ply")
+    np.testing.assert_allclose(cloud.points, points, atol=1e-6)
+    assert cloud.normals is not None
+
+
+def test_xyz_empty_field_is_refused_naming_the_line() -> None:
+    rows = [f"{i}.0,{i}.5,{-i}.0" for i in range(100)]
+    for bad in ("1.0,,2.0,3.0", ",1.0,2.0,3.0", "1.0, ,2.0"):
+        rows[41] = bad
+        with pytest.raises(InvalidPrompt, match="xyz line 42 has an empty field"):
+            read_prompt("\n".join(rows).encode(), "xyz")
+    rows[41] = "1.0,2.0,3.0,"  # a trailing comma ends the row: nothing is shifted
+    assert read_prompt("\n".join(rows).encode(), "xyz").points.shape == (100, 3)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "stl", "ply", "xyz", "npy"])
+def test_gzip_compressed_prompt_says_so(fmt: str) -> None:
+    import gzip
+
+    raw = {"obj": _box_bytes("obj"), "stl": _box_bytes("stl")}.get(fmt, b"data" * 100)
+    with pytest.raises(InvalidPrompt, match=f"the {fmt} file is gzip-compressed"):
+        read_prompt(gzip.compress(raw), fmt)
+
+
+def test_binary_stl_whose_length_does_not_match_its_header() -> None:
+    data = _box_bytes("stl")  # 12 triangles: 84 + 12 × 50 bytes
+    with pytest.raises(
+        InvalidPrompt,
+        match=r"header declares 12 triangles \(684 bytes\), but the file holds 654 bytes "
+        r"\(11 triangles and 20 more bytes\)",
+    ):
+        read_prompt(data[:-30], "stl")
+    wrong = data[:80] + (1000).to_bytes(4, "little") + data[84:]
+    with pytest.raises(InvalidPrompt, match=r"declares 1000 triangles .* holds 684 bytes"):
+        read_prompt(wrong, "stl")
+
+
+def test_gltf_with_external_buffers_asks_for_a_glb() -> None:
+    files = trimesh.exchange.gltf.export_gltf(trimesh.creation.box())  # buffers apart
+    with pytest.raises(
+        InvalidPrompt, match=r"external buffer files \(gltf_buffer_0.bin, .*upload a \.glb"
+    ):
+        read_prompt(files["model.gltf"], "gltf")
+
+
+@pytest.mark.parametrize("name", ["normals", "colors", "labels"])
+def test_lone_npz_array_with_another_name_is_not_taken_as_points(name: str) -> None:
+    points, normals = _cloud()
+    buffer = io.BytesIO()
+    np.savez(buffer, **{name: normals})
+    with pytest.raises(InvalidPrompt, match=rf"needs a 'points' array .*\['{name}'\].*arr_0"):
+        read_prompt(buffer.getvalue(), "npz")
+    for accepted in ("arr_0", "xyz", "points"):
+        buffer = io.BytesIO()
+        np.savez(buffer, **{accepted: points})
+        np.testing.assert_allclose(read_prompt(buffer.getvalue(), "npz").points, points)

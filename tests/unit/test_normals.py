@@ -133,3 +133,19 @@ def test_ensure_normals_estimates_only_when_missing() -> None:
     assert estimated.normals is not None and estimated.normals.shape == (2000, 3)
     assert estimated.points is points
     assert _agreement(estimated.normals, true) >= 0.95
+
+
+@pytest.mark.parametrize(
+    "radius, centre",
+    [(1.0, (1e4, 0.0, 0.0)), (5.0, (5e5, 5e6, 100.0)), (1.0, (1e9, -1e9, 1e9))],
+    ids=["unit-sphere-at-1e4", "5m-sphere-at-utm", "unit-sphere-at-1e9"],
+)
+def test_clouds_far_from_the_origin_get_outward_normals(
+    radius: float, centre: tuple[float, float, float]
+) -> None:
+    """Qhull (in open3d's orientation) failed on these with a precision error."""
+    points, true = _sphere(3000, seed=5)
+    points = (points - [1.0, 2.0, 3.0]) / 2.0 * radius + centre
+    normals = estimate_normals(points)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-9)
+    assert _agreement(normals, true) >= 0.95

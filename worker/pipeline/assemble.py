@@ -27,11 +27,28 @@ def _trimesh(mesh: MeshData) -> Any:
     return trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
 
 
+def scene_centre(parts: Sequence[MeshData]) -> FloatArray:
+    """The centre (3,) of the bounding box of all the parts' vertices (zeros if none)."""
+    used = [p.vertices for p in parts if len(p.vertices)]
+    if not used:
+        return np.zeros(3)
+    low = np.min([v.min(axis=0) for v in used], axis=0)
+    high = np.max([v.max(axis=0) for v in used], axis=0)
+    return np.asarray((low + high) / 2.0, dtype=np.float64)
+
+
 def export_scene(
     parts: Sequence[MeshData], fmt: str = "glb", names: Sequence[str] | None = None
 ) -> bytes:
-    """Placed parts -> file bytes. GLB keeps one node per part (named ``part_000``…);
-    OBJ and PLY hold the concatenated mesh."""
+    """Placed parts (world vertices (v,3) float64, faces (f,3)) -> file bytes.
+
+    GLB keeps one node per part (named ``part_000``…). GLB stores vertices as 32-bit
+    floats, so each part's vertices are stored relative to :func:`scene_centre` and the
+    node's matrix (JSON doubles) translates them back: world coordinates keep float64
+    precision far from the origin, and 32-bit precision relative to the object's size.
+    OBJ (decimal text) and PLY (binary, double positions, as :func:`mesh_to_ply`) hold the
+    concatenated mesh in world coordinates.
+    """
     import trimesh
 
     if fmt not in EXPORT_FORMATS:
@@ -40,10 +57,24 @@ def export_scene(
         raise ValueError("nothing to export: no parts")
     names = list(names) if names is not None else [f"part_{i:03d}" for i in range(len(parts))]
     if fmt == "glb":
+        centre = scene_centre(parts)
+        to_world = np.eye(4)
+        to_world[:3, 3] = centre
         scene = trimesh.Scene()
         for name, part in zip(names, parts, strict=True):
-            scene.add_geometry(_trimesh(part), node_name=name, geom_name=name)
+            local = MeshData(np.asarray(part.vertices, np.float64) - centre, part.faces)
+            scene.add_geometry(_trimesh(local), node_name=name, geom_name=name, transform=to_world)
         data = scene.export(file_type="glb")
+    elif fmt == "ply":  # trimesh's PLY writer rounds positions to 32-bit floats
+        offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+        data = mesh_to_ply(
+            MeshData(
+                np.concatenate([np.asarray(p.vertices, np.float64) for p in parts]),
+                np.concatenate(
+                    [np.asarray(p.faces, np.int64) + o for p, o in zip(parts, offsets, strict=True)]
+                ),
+            )
+        )
     else:
         merged: Any = trimesh.util.concatenate([_trimesh(p) for p in parts])
         data = merged.export(file_type=fmt)

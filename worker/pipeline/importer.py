@@ -5,7 +5,8 @@ Two ways to find the parts, in this order:
 - **scene nodes** — a GLB/glTF with two or more triangle-mesh nodes gives one part per node:
   the node's geometry as stored (its own frame) and the node's world transform (4,4);
 - **connected components** — anything else (one node, or OBJ/PLY/STL/OFF) is flattened to
-  one mesh in its world frame, its coincident vertices merged, and split into the components
+  one mesh in its world frame, its coincident vertices merged (in a centred, scaled frame
+  for huge coordinates: ``io.merge_frame``), and split into the components
   trimesh's ``split(only_watertight=False)`` finds (faces joined by shared edges). A
   component under ``min_face_share`` of the faces (0.5%) is merged into the nearest kept
   component (smallest distance from its vertex centroid to that component's bounding box),
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.pipeline.io import MAX_ABS_COORDINATE, beyond_bound
+from worker.pipeline.io import MAX_ABS_COORDINATE, beyond_bound, merge_frame, mesh_file_problem
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -50,7 +51,9 @@ def import_format(filename: str) -> str:
 def load_mesh_file(data: bytes, fmt: str) -> Any:
     """File bytes -> a ``trimesh.Scene`` (GLB/glTF) or ``trimesh.Trimesh`` (the others).
 
-    Vertices are kept as stored (no processing). ValueError for anything unreadable.
+    Vertices are kept as stored (no processing). ValueError for anything unreadable; for
+    gzip-compressed bytes, a .gltf with external buffers or a binary STL whose length does
+    not match its triangle count it says so (``io.mesh_file_problem``).
     """
     import trimesh
 
@@ -62,10 +65,14 @@ def load_mesh_file(data: bytes, fmt: str) -> Any:
         else:
             loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many kinds for bad bytes
-        why = " ".join(str(exc).split()) or type(exc).__name__
+        why = mesh_file_problem(data, fmt) or " ".join(str(exc).split()) or type(exc).__name__
         raise ValueError(f"could not read the file as a {fmt} mesh: {why}") from None
     if not isinstance(loaded, trimesh.Scene | trimesh.Trimesh):
         raise ValueError(f"could not read the file as a {fmt} mesh: got {type(loaded).__name__}")
+    if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0:
+        problem = mesh_file_problem(data, fmt)  # trimesh reads gzip or a bad STL as empty
+        if problem:
+            raise ValueError(f"could not read the file as a {fmt} mesh: {problem}")
     return loaded
 
 
@@ -121,18 +128,26 @@ def components(
     """Split ``mesh`` (vertices (v,3), faces (f,3)) into its edge-connected components.
 
     Coincident vertices are merged first (so a seam of duplicated vertices does not split a
-    part). Components under ``min_face_share`` of the faces, and any beyond the
-    ``max_parts`` largest, are merged into their nearest kept component. Returned in the
-    order of their first face in ``mesh``.
+    part), in :func:`~worker.pipeline.io.merge_frame` so that huge coordinates (up to
+    ±``MAX_ABS_COORDINATE``) do not overflow trimesh's rounding; the merged vertices keep
+    their coordinates exactly. Components under ``min_face_share`` of the faces, and any
+    beyond the ``max_parts`` largest, are merged into their nearest kept component.
+    Returned in the order of their first face in ``mesh``.
     """
     import trimesh
 
     if max_parts < 1:
         raise ValueError(f"max_parts must be at least 1, got {max_parts}")
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, validate=False)
+    centre, scale = merge_frame(mesh.vertices)
+    local = (np.asarray(mesh.vertices, np.float64) - centre) / scale
+    tm = trimesh.Trimesh(local, mesh.faces, process=False, validate=False)
     tm.merge_vertices(merge_tex=True, merge_norm=True)
     faces = np.asarray(tm.faces, np.int64)
-    vertices = np.asarray(tm.vertices, np.float64)
+    # each merged vertex is its group's first original one (what trimesh keeps), read from
+    # the input rather than mapped back from the merge frame: no rounding
+    first = np.full(len(tm.vertices), len(mesh.vertices), np.int64)
+    np.minimum.at(first, faces.ravel(), np.asarray(mesh.faces, np.int64).ravel())
+    vertices = np.ascontiguousarray(mesh.vertices[first], np.float64)
     labels = component_labels(len(faces), np.asarray(tm.face_adjacency, np.int64))
     order = np.argsort(labels, kind="stable")  # faces grouped by label, ascending within
     groups = np.split(order, np.flatnonzero(np.diff(labels[order])) + 1)

@@ -17,6 +17,8 @@ Shapes: ``points`` (n,3) float64, ``normals`` (n,3) float64 unit vectors or None
 from __future__ import annotations
 
 import io
+import json
+import math
 import re
 import struct
 import zipfile
@@ -35,7 +37,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CloudLimits",
+    "beyond_bound",
     "detect_format",
+    "merge_frame",
+    "mesh_file_problem",
     "read_prompt",
     "validate_cloud",
 ]
@@ -48,6 +53,11 @@ _ZERO_NORMAL = 1e-12
 MAX_ABS_COORDINATE = 1e12
 #: a bounding box smaller than this × max(1, largest |coordinate|) is degenerate
 MIN_RELATIVE_EXTENT = 1e-12
+#: a cloud whose points all lie within this × its bounding box of one line is collinear
+MIN_RELATIVE_WIDTH = 1e-9
+#: trimesh merges vertices by rounding coordinates × 1e8 to int64, which overflows beyond
+#: |coordinate| ≈ 9.2e10; merges run in a frame where no |coordinate| exceeds this
+_MERGE_SAFE = 1e9
 
 
 @dataclass(frozen=True)
@@ -111,6 +121,8 @@ def read_prompt(
         raise InvalidPrompt(
             f"prompt is too large: {len(data)} bytes; the limit is {limits.max_bytes} bytes"
         )
+    if _is_gzip(data, fmt):
+        raise InvalidPrompt(_gzip_message(fmt))
     if fmt == "ply":
         cloud = _read_ply(
             data, sample_points=sample_points, seed=seed, limits=limits, check=check_points
@@ -139,7 +151,8 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     """Check ``cloud`` against ``limits`` and return a clean copy.
 
     Rejects NaN/inf in points or normals, coordinates beyond ±``MAX_ABS_COORDINATE``,
-    too few or too many points, a degenerate (zero-size) bounding box and zero-length
+    too few or too many points, a degenerate (zero-size) bounding box, collinear points
+    (fewer than 3 distinct points off one line; planar clouds are fine) and zero-length
     normals. Normals are rescaled to unit length.
     Returns points (n,3) float64 C-contiguous, normals (n,3) float64 C-contiguous or None.
     """
@@ -169,6 +182,7 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
             f"{MIN_RELATIVE_EXTENT * scale:.3g} is needed ({MIN_RELATIVE_EXTENT:.0e} × the "
             "largest |coordinate|, or × 1 for smaller ones): rescale the cloud"
         )
+    _check_not_collinear(points, extent, MIN_RELATIVE_EXTENT * scale)
 
     normals: FloatArray | None = None
     if cloud.normals is not None:
@@ -182,6 +196,48 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
             raise InvalidPrompt(f"prompt has {zero} zero-length normals")
         normals = np.ascontiguousarray(normals / length[:, None])
     return PointCloud(points, normals)
+
+
+def _check_not_collinear(points: FloatArray, extent: float, least: float) -> None:
+    """Refuse points (n,3) that all lie on one line: the stages need 3 points off a line.
+
+    O(n): the line is the principal axis of the centred points (eigenvector of their 3×3
+    scatter with the largest eigenvalue); the cloud is collinear when its farthest point
+    from that line is within ``least`` (the smallest accepted bounding box) or within
+    ``MIN_RELATIVE_WIDTH`` × ``extent`` (its bounding box's largest side). Two distinct
+    points, repeated any number of times, are collinear.
+    """
+    centred = points - points.mean(axis=0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    axis = vecs[:, 2]  # ascending eigenvalues: the last is the line's direction
+    off_line = centred - np.outer(centred @ axis, axis)
+    width = float(np.sqrt(np.max(np.einsum("ij,ij->i", off_line, off_line))))
+    needed = max(least, MIN_RELATIVE_WIDTH * extent)
+    if width <= needed:
+        raise InvalidPrompt(
+            f"degenerate prompt: its {len(points)} points lie on one line (the farthest is "
+            f"{width:.3g} from it; at least {needed:.3g} is needed): a cloud needs at least "
+            "3 distinct points that are not collinear"
+        )
+
+
+def merge_frame(vertices: FloatArray) -> tuple[FloatArray, float]:
+    """A frame in which trimesh's vertex merge is safe: ``(centre (3,), scale)``.
+
+    trimesh merges vertices (``merge_vertices``, ``process``) by rounding coordinates × 1e8
+    to int64, which overflows beyond |coordinate| ≈ 9.2e10 and merges every vertex into
+    one. ``(vertices - centre) / scale`` has no |coordinate| above ``_MERGE_SAFE`` (1e9).
+    vertices : (v,3) finite float. The identity (zeros, 1.0) when they already fit, so
+    ordinary meshes merge exactly as before; else the bounding box's centre and a power of
+    two (dividing and multiplying by it is exact).
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if vertices.size == 0 or float(np.max(np.abs(vertices))) <= _MERGE_SAFE:
+        return np.zeros(3), 1.0
+    centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+    largest = float(np.max(np.abs(vertices - centre)))
+    scale = 2.0 ** math.ceil(math.log2(largest / _MERGE_SAFE)) if largest > _MERGE_SAFE else 1.0
+    return centre, scale
 
 
 # --------------------------------------------------------------------------- PLY
@@ -232,13 +288,18 @@ def _ply_type(name: str, line: str) -> str:
         raise InvalidPrompt(f"PLY header has unknown property type {name!r} in {line!r}") from None
 
 
+#: the line that ends a PLY header (not the words inside a comment line)
+_END_HEADER = re.compile(rb"^[ \t]*end_header[ \t\r]*$", re.MULTILINE)
+
+
 def _parse_ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
     """Return (byte-order prefix or "" for ascii, elements, offset of the body)."""
     if data.split(b"\n", 1)[0].strip() != b"ply":
         raise InvalidPrompt("not a PLY file: it does not start with 'ply'")
-    end = data.find(b"end_header")
-    if end < 0:
+    found = _END_HEADER.search(data)
+    if found is None:
         raise InvalidPrompt("invalid PLY header: no 'end_header' line")
+    end = found.start()
     newline = data.find(b"\n", end)
     body = len(data) if newline < 0 else newline + 1
     lines = data[:end].decode("latin-1").splitlines()[1:]
@@ -422,13 +483,17 @@ def _ascii_vertex_columns(
 ) -> dict[str, FloatArray]:
     props = element.properties
     if not element.has_lists:
-        try:
-            flat = np.array(" ".join(rows).split(), dtype=np.float64)
-        except ValueError:
-            flat = None
-        if flat is not None and flat.size == len(props) * len(rows):
-            table = flat.reshape(len(rows), len(props))
-            return {p.name: table[:, i] for i, p in enumerate(props) if p.name in _WANTED}
+        split = [row.split() for row in rows]
+        # every row must have the width, not just the total: a row with one value too many
+        # next to one with one too few would shift values between vertices
+        if all(len(tokens) == len(props) for tokens in split):
+            try:
+                flat = np.array([t for tokens in split for t in tokens], dtype=np.float64)
+            except ValueError:
+                flat = None
+            if flat is not None:
+                table = flat.reshape(len(rows), len(props))
+                return {p.name: table[:, i] for i, p in enumerate(props) if p.name in _WANTED}
     table, _ = _ascii_walk(rows, element, None, at_end)  # finds the bad row, or handles lists
     scalars = [p.name for p in props if p.count_dtype is None]
     return {name: table[:, i] for i, name in enumerate(scalars) if name in _WANTED}
@@ -436,16 +501,17 @@ def _ascii_vertex_columns(
 
 def _ascii_polygons(rows: list[str], element: _PlyElement, at_end: bool) -> Polygons:
     keep = _face_list_name(element)
-    if len(element.properties) == 1:
-        try:
-            flat = np.array(" ".join(rows).split(), dtype=np.int64)
-        except ValueError:
-            flat = None
-        if flat is not None and flat.size:
-            size = int(flat[0])
-            if size >= 0 and flat.size == len(rows) * (size + 1):
-                table = flat.reshape(len(rows), size + 1)
-                if (table[:, 0] == size).all():
+    if len(element.properties) == 1 and rows:
+        split = [row.split() for row in rows]
+        width = len(split[0])
+        if all(len(tokens) == width for tokens in split):  # per row, as for vertices
+            try:
+                flat = np.array([t for tokens in split for t in tokens], dtype=np.int64)
+            except ValueError:
+                flat = None
+            if flat is not None and flat.size:
+                table = flat.reshape(len(rows), width)
+                if (table[:, 0] == width - 1).all():
                     return [np.ascontiguousarray(table[:, 1:])]
     _, kept = _ascii_walk(rows, element, keep, at_end)
     return _group_polygons(kept)
@@ -608,10 +674,16 @@ def _binary_walk(
 # --------------------------------------------------------------------------- XYZ / TXT
 
 _SEPARATORS = re.compile(r"[,\s]+")
+#: a comma with nothing but blanks before it since the line's start or the last comma
+_EMPTY_FIELD = re.compile(r"(?:^|,)\s*,")
 
 
 def _read_xyz(data: bytes, fmt: str, limits: CloudLimits) -> PointCloud:
-    """Rows of ``x y z`` or ``x y z nx ny nz``, separated by whitespace or commas."""
+    """Rows of ``x y z`` or ``x y z nx ny nz``, separated by whitespace or commas.
+
+    An empty field (``1,,2,3`` or a leading comma) is refused: dropping it would shift the
+    values after it. Trailing commas (``1,2,3,``) are ignored: nothing follows them.
+    """
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -623,6 +695,11 @@ def _read_xyz(data: bytes, fmt: str, limits: CloudLimits) -> PointCloud:
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
+        if "," in line and _EMPTY_FIELD.search(line.rstrip(", \t")):
+            raise InvalidPrompt(
+                f"{fmt} line {number} has an empty field: {line[:80]!r}; every value "
+                "between commas must be a number"
+            )
         row = _SEPARATORS.split(line.strip(","))
         if not line.isascii() or "_" in line:  # float() reads "1_0" and "١" as numbers
             bad = [t for t in row if not t.isascii() or "_" in t]
@@ -667,6 +744,24 @@ def _read_xyz(data: bytes, fmt: str, limits: CloudLimits) -> PointCloud:
 # --------------------------------------------------------------------------- NPY / NPZ
 
 _NPY_MAGIC = b"\x93NUMPY"
+#: names under which a lone npz array is read as the points ("arr_0" is what
+#: ``np.savez(f, array)`` calls it); any other lone array is refused, not guessed at
+_NPZ_POINT_NAMES = (
+    "points",
+    "arr_0",
+    "xyz",
+    "pts",
+    "cloud",
+    "point_cloud",
+    "pointcloud",
+    "pc",
+    "vertices",
+    "verts",
+    "positions",
+    "pos",
+    "coords",
+    "coordinates",
+)
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 
 
@@ -706,10 +801,12 @@ def _read_npz(data: bytes) -> PointCloud:
                             f"npz 'normals' must match 'points' {points.shape}, got {normals.shape}"
                         )
                 return PointCloud(points.astype(np.float64), _as_float(normals))
-            if len(keys) == 1:
+            if len(keys) == 1 and keys[0].lower() in _NPZ_POINT_NAMES:
                 return _cloud_from_array(archive[keys[0]], f"npz array {keys[0]!r}")
             raise InvalidPrompt(
                 f"npz prompt needs a 'points' array (and optionally 'normals'), got keys {keys}"
+                f"; a lone (n,3) or (n,6) array may instead be named one of "
+                f"{', '.join(_NPZ_POINT_NAMES[1:])}"
             )
     except ValueError as exc:
         if "pickle" in str(exc).lower() or "object" in str(exc).lower():
@@ -758,27 +855,108 @@ def _make_trimesh(vertices: FloatArray, triangles: IntArray) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=vertices, faces=triangles, process=False, validate=False)
 
 
+def _is_gzip(data: bytes, fmt: str) -> bool:
+    """``data`` starts with gzip's magic bytes (and, for STL, whose 80-byte header may
+    hold anything, is not a binary STL of the right length)."""
+    return data[:2] == b"\x1f\x8b" and not (fmt == "stl" and _stl_problem(data) is None)
+
+
+def _gzip_message(fmt: str) -> str:
+    return (
+        f"the {fmt} file is gzip-compressed: decompress it (gunzip) and upload the "
+        f"{fmt} file itself"
+    )
+
+
+def _stl_problem(data: bytes) -> str | None:
+    """What is wrong with a binary STL whose length does not match its header's triangle
+    count, or None (a binary STL of the right length, or an ASCII one)."""
+    head = data[:4096]
+    if data.lstrip()[:5].lower() == b"solid" and head.isascii() and b"\x00" not in head:
+        return None  # ASCII STL
+    if len(data) < 84:
+        return f"a binary STL needs an 84-byte header, but the file holds {len(data)} bytes"
+    declared = int.from_bytes(data[80:84], "little")
+    expected = 84 + 50 * declared
+    if len(data) == expected:
+        return None
+    whole, spare = divmod(len(data) - 84, 50)
+    tail = f" and {spare} more bytes" if spare else ""
+    return (
+        f"binary STL header declares {declared} triangles ({expected} bytes), but the file "
+        f"holds {len(data)} bytes ({whole} triangles{tail}): it is truncated or its "
+        "triangle count is wrong"
+    )
+
+
+def _external_buffers(data: bytes) -> list[str]:
+    """The external files (``uri`` not a ``data:`` URI) a .gltf's buffers refer to."""
+    try:
+        document = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return []  # not JSON: trimesh reports it
+    buffers = document.get("buffers") if isinstance(document, dict) else None
+    uris = [b.get("uri") for b in buffers or [] if isinstance(b, dict)]
+    return [u for u in uris if isinstance(u, str) and not u.startswith("data:")]
+
+
+def mesh_file_problem(data: bytes, fmt: str) -> str | None:
+    """Why a ``fmt`` mesh file cannot be read, for files trimesh misreports (it says "no
+    faces" or raises a TypeError), or None: gzip-compressed bytes, a .gltf whose buffers
+    are separate files, a binary STL whose length does not match its triangle count."""
+    if _is_gzip(data, fmt):
+        return _gzip_message(fmt)
+    if fmt == "gltf":
+        external = _external_buffers(data)
+        if external:
+            return (
+                f"the gltf file keeps its data in external buffer files "
+                f"({', '.join(external[:3])}), which are not supported: upload a .glb "
+                "(binary glTF), or a .gltf with its buffers embedded as data: URIs"
+            )
+    if fmt == "stl":
+        return _stl_problem(data)
+    return None
+
+
+def _check_mesh_vertices(vertices: FloatArray, fmt: str) -> None:
+    """Refuse NaN/inf vertex coordinates and any beyond ±``MAX_ABS_COORDINATE``."""
+    bad = int(np.count_nonzero(~np.isfinite(vertices)))
+    if bad:
+        raise InvalidPrompt(f"{fmt} mesh has {bad} NaN/inf vertex coordinates")
+    largest = float(np.max(np.abs(vertices))) if vertices.size else 0.0
+    if largest > MAX_ABS_COORDINATE:
+        raise InvalidPrompt(f"{fmt} mesh has {beyond_bound(vertices, largest)}")
+
+
 def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
     """Load a mesh from bytes with trimesh, flattening scenes; requires > 0 faces and
-    finite vertices (checked before trimesh's processing, which would drop NaN/inf
-    vertices and their faces silently)."""
+    finite vertices within ±``MAX_ABS_COORDINATE`` (checked before trimesh's processing,
+    which would drop NaN/inf vertices and their faces silently). The processing (a vertex
+    merge) runs in :func:`merge_frame`, where huge coordinates do not overflow it."""
     import trimesh
 
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for bad bytes, some cryptic
-        raise InvalidPrompt(
-            f"could not read {fmt} mesh: the file is malformed or truncated "
-            f"({type(exc).__name__}: {exc})"
-        ) from None
+        why = mesh_file_problem(data, fmt) or (
+            f"the file is malformed or truncated ({type(exc).__name__}: {exc})"
+        )
+        raise InvalidPrompt(f"could not read {fmt} mesh: {why}") from None
     if not isinstance(loaded, trimesh.Trimesh):
         raise InvalidPrompt(f"could not read {fmt} mesh: got {type(loaded).__name__}, not a mesh")
     if len(loaded.faces) == 0:
-        raise InvalidPrompt(f"could not read {fmt} mesh: it has no faces")
-    bad = int(np.count_nonzero(~np.isfinite(np.asarray(loaded.vertices, dtype=np.float64))))
-    if bad:
-        raise InvalidPrompt(f"{fmt} mesh has {bad} NaN/inf vertex coordinates")
-    return loaded.process()
+        problem = mesh_file_problem(data, fmt)
+        raise InvalidPrompt(f"could not read {fmt} mesh: {problem or 'it has no faces'}")
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    _check_mesh_vertices(vertices, fmt)
+    centre, scale = merge_frame(vertices)
+    if scale == 1.0 and not centre.any():
+        return loaded.process()
+    loaded.vertices = (vertices - centre) / scale
+    loaded.process()
+    loaded.vertices = np.asarray(loaded.vertices, dtype=np.float64) * scale + centre
+    return loaded
 
 
 def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> PointCloud:
@@ -786,8 +964,7 @@ def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> Poin
     import trimesh
 
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
-        raise InvalidPrompt(f"{fmt} mesh has NaN/inf vertex coordinates")
+    _check_mesh_vertices(vertices, fmt)
     area = float(mesh.area)
     if not area > 0.0:
         raise InvalidPrompt(f"degenerate {fmt} mesh: its surface area is zero")

@@ -33,6 +33,11 @@ def estimate_normals(points: FloatArray, k: int = 16) -> FloatArray:
     flipped as a whole so that most normals point away from the centroid, i.e. the sum of
     ``dot(n_i, p_i - centroid)`` is positive.
 
+    Everything runs on the points centred on their bounding box and scaled to a unit
+    diagonal: Qhull (inside the orientation) fails on clouds far from the origin, such as
+    a unit sphere at 1e4 or a scan in UTM coordinates. A translation and a uniform scale
+    leave normals unchanged, so none are mapped back.
+
     Returns (n,3) float64 C-contiguous unit vectors. Deterministic: the same points give
     the same normals.
     """
@@ -47,13 +52,16 @@ def estimate_normals(points: FloatArray, k: int = 16) -> FloatArray:
     if k < 3:
         raise ValueError(f"k must be at least 3, got {k}")
     knn = min(k, n - 1)
+    low, high = pts.min(axis=0), pts.max(axis=0)
+    diagonal = float(np.linalg.norm(high - low)) or 1.0
+    pts = (pts - (low + high) / 2.0) / diagonal  # the unit frame: see the docstring
 
     # Qhull, which open3d uses to build the orientation graph, rejects exactly cospherical
     # or coplanar input and is very slow on large coplanar patches (a box's faces). The
     # graph is therefore built on a copy joggled by a seeded, negligible amount
-    # (1e-7 of the bounding-box diagonal); the plane fit uses the exact points.
-    scale = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) or 1.0
-    jitter = np.random.default_rng(0).normal(scale=1e-7 * scale, size=pts.shape)
+    # (1e-7 of the bounding-box diagonal, which is 1 here); the plane fit uses the exact
+    # points.
+    jitter = np.random.default_rng(0).normal(scale=1e-7, size=pts.shape)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=knn))
     joggled = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts + jitter))
