@@ -178,6 +178,15 @@ class BlobStore(Protocol):
         """Remove the blob under ``key``; deleting a missing key is a no-op."""
         ...
 
+    def stored(self) -> Iterator[tuple[str, float]]:
+        """Every blob in the store: (key, when it was last written, epoch seconds). A put
+        of bytes already there writes them again, so the time is the latest put's."""
+        ...
+
+    def written_at(self, key: str) -> float | None:
+        """When the blob under ``key`` was last written (epoch seconds); None if absent."""
+        ...
+
 
 def put_many(
     store: BlobStore, items: Sequence[tuple[bytes, str]], max_workers: int = 8
@@ -365,6 +374,23 @@ class LocalBlobStore:
         with contextlib.suppress(FileNotFoundError):
             self.path_for(key).unlink()
 
+    def stored(self) -> Iterator[tuple[str, float]]:
+        if not self.root.is_dir():
+            return
+        for shard in sorted(self.root.iterdir()):
+            if not shard.is_dir() or len(shard.name) != 2:
+                continue
+            for path in sorted(shard.iterdir()):  # temp files (".<key>.….tmp") are skipped
+                if _KEY_RE.fullmatch(path.name) and path.name.startswith(shard.name):
+                    with contextlib.suppress(FileNotFoundError):  # deleted meanwhile
+                        yield path.name, path.stat().st_mtime
+
+    def written_at(self, key: str) -> float | None:
+        try:
+            return self.path_for(key).stat().st_mtime
+        except FileNotFoundError:
+            return None
+
 
 class FsspecBlobStore:
     """Blobs under an fsspec URL, typically ``s3://bucket/prefix`` (needs s3fs).
@@ -470,6 +496,38 @@ class FsspecBlobStore:
     def delete(self, key: str) -> None:
         with contextlib.suppress(FileNotFoundError):
             self.fs.rm_file(self.path_for(key))
+
+    def stored(self) -> Iterator[tuple[str, float]]:
+        self.fs.invalidate_cache(self.base)
+        with self._reachable("list", "*"):
+            found = self.fs.find(self.base, detail=True)
+        for path, info in sorted(found.items()):
+            key = path.rsplit("/", 1)[-1]
+            if _KEY_RE.fullmatch(key) and path.endswith("/".join(_relative_parts(key))):
+                yield key, _modified(info)
+
+    def written_at(self, key: str) -> float | None:
+        path = self.path_for(key)
+        self.fs.invalidate_cache(path)
+        try:
+            with self._reachable("stat", key):
+                return _modified(self.fs.info(path))
+        except FileNotFoundError:
+            return None
+
+
+def _modified(info: dict[str, Any]) -> float:
+    """An fsspec entry's last-write time, epoch seconds: S3's ``LastModified``, else the
+    backend's ``mtime``/``created`` (a datetime or a number)."""
+    from datetime import datetime
+
+    for name in ("LastModified", "mtime", "created"):
+        value = info.get(name)
+        if isinstance(value, datetime):
+            return value.timestamp()
+        if isinstance(value, int | float):
+            return float(value)
+    raise ValueError(f"the blob store gives no modification time for {info.get('name')}")
 
 
 def blob_store_from_url(url: str) -> BlobStore:

@@ -395,6 +395,21 @@ def cmd_reap(args: argparse.Namespace) -> int:
     return 1 if any(a.startswith("error") for _, a in found) else 0
 
 
+def cmd_gc(args: argparse.Namespace) -> int:
+    found = _client(Settings.from_env()).collect_garbage(
+        args.older_than * 3600.0, dry_run=args.dry_run
+    )
+    if args.json:
+        print(json.dumps(found.summary()))
+    else:
+        verb = "would delete" if found.dry_run else "deleted"
+        print(
+            f"{verb} {len(found.deleted)} of {found.scanned} blobs; kept {found.live} in use "
+            f"and {found.young} written in the last {args.older_than:g} h"
+        )
+    return 0
+
+
 def cmd_health(args: argparse.Namespace) -> int:
     from worker.ops import health
 
@@ -979,6 +994,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-requeue", action="store_true", help="fail them instead of requeueing")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reap)
+
+    p = sub.add_parser("gc", help="delete blobs no version or unfinished job refers to")
+    p.add_argument(
+        "--older-than",
+        type=_bounded(float, 1.0),
+        default=24.0,
+        metavar="HOURS",
+        help="only blobs last written this long ago (default 24; at least 1: work in flight "
+        "writes its blobs before the rows that name them)",
+    )
+    p.add_argument("--dry-run", action="store_true", help="count, delete nothing")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_gc)
 
     p = sub.add_parser("health", help="can this deployment take jobs? (exit 0 yes, 1 no)")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for workers")

@@ -41,6 +41,7 @@ from schemas.requests import EditRequest, GenerateRequest, PartOps
 from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import BlobStoreUnavailable
+from storage.gc import Collected, collect
 from storage.models import Asset, AssetVersion
 from worker.config import ConfigError, Settings
 from worker.pipeline.plugins import Registry
@@ -589,6 +590,17 @@ class Client:
             again if requeue and distributed else None,
             self.waiting if distributed else None,  # a backlog is not lost work, either way
         )
+
+    @_answers
+    def collect_garbage(
+        self, older_than_s: float = 86400.0, *, dry_run: bool = False
+    ) -> Collected:
+        """Delete the blobs no version and no job that may still run refers to, last
+        written more than ``older_than_s`` ago (``storage.gc``); returns what was found
+        (:class:`storage.gc.Collected`). Reads every version's manifest."""
+        if not older_than_s >= 0:
+            raise InvalidRequest(f"older_than_s must be >= 0, got {older_than_s}")
+        return collect(self.rt.db.session, self.rt.blobs, older_than_s, dry_run=dry_run)
 
     def waiting(self, queue: str) -> int:
         """How many messages wait in ``queue`` on the broker (``worker.ops.queue_depths``)."""

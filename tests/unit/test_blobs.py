@@ -6,6 +6,7 @@ import hashlib
 import itertools
 import os
 import random
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,6 +130,22 @@ def backend(request: pytest.FixtureRequest, tmp_path: Path) -> Backend:
 def test_store_satisfies_protocol(backend: Backend) -> None:
     assert isinstance(backend.store, BlobStore)
     assert backend.store.url.startswith("file:///" if backend.name == "local" else "s3://")
+
+
+def test_stored_lists_every_blob_with_when_it_was_last_written(backend: Backend) -> None:
+    """What garbage collection walks: every key, once, with a write time near now (a put
+    of the same bytes writes them again); nothing else in the store is listed."""
+    store = backend.store
+    assert list(store.stored()) == []
+    before = time.time() - 5
+    refs = [store.put(_bytes(n)) for n in (1, 2, 3)]
+    listed = dict(store.stored())
+    assert set(listed) == {r.key for r in refs}
+    assert all(before < t < time.time() + 5 for t in listed.values())
+    assert store.written_at(refs[0].key) == pytest.approx(listed[refs[0].key], abs=1.0)
+    store.delete(refs[0].key)
+    assert refs[0].key not in dict(store.stored())
+    assert store.written_at(refs[0].key) is None
 
 
 def test_round_trip(backend: Backend) -> None:
