@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.unit.scenes import world_vertices
 from worker.pipeline.assemble import export_scene, mesh_from_bytes, mesh_to_ply
 from worker.pipeline.types import MeshData
 
@@ -57,16 +58,6 @@ def test_truncated_and_corrupt_part_ply_are_refused() -> None:
         mesh_to_ply(MeshData(np.zeros((3, 3)), np.array([[0, 1, 3]])))
 
 
-def _world(glb: bytes) -> dict[str, np.ndarray]:
-    """Each mesh node's vertices in the world frame (float64), by node name."""
-    scene = trimesh.load(io.BytesIO(glb), file_type="glb", process=False)
-    out = {}
-    for node in scene.graph.nodes_geometry:
-        pose, geometry = scene.graph[node]
-        out[node] = trimesh.transform_points(scene.geometry[geometry].vertices, pose)
-    return out
-
-
 def _placed_parts(offset: float) -> list[MeshData]:
     sphere = trimesh.creation.icosphere(subdivisions=2)
     box = trimesh.creation.box().apply_translation([3.0, 0.0, 0.0])
@@ -81,7 +72,7 @@ def test_glb_keeps_world_coordinates_far_from_the_origin(offset: float) -> None:
     """GLB vertices are 32-bit floats: baked in at 1e9 a box collapsed, at 5e6 a sphere
     was blocky. Stored around the scene's centre, with the offset in the node matrices."""
     parts = _placed_parts(offset)
-    world = _world(export_scene(parts))
+    world = world_vertices(export_scene(parts))
     assert sorted(world) == ["part_000", "part_001"]
     for i, part in enumerate(parts):
         np.testing.assert_allclose(world[f"part_{i:03d}"], part.vertices, rtol=0, atol=1e-6)

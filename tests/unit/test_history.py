@@ -17,6 +17,7 @@ from schemas import BlobRef, InvalidPrompt, InvalidRequest, NotFound, VersionMan
 from storage import repo
 from storage.blobs import put_many
 from storage.models import Asset, AssetVersion
+from tests.unit.scenes import world_vertices
 from worker import cli, history
 from worker.client import Client
 from worker.config import Settings
@@ -72,15 +73,6 @@ def _versions(client: Client) -> int:
         return int(s.scalar(select(func.count()).select_from(AssetVersion)) or 0)
 
 
-def _world_vertices(scene: trimesh.Scene) -> dict[str, np.ndarray]:
-    """Each mesh node's vertices in the world frame, by node name."""
-    out = {}
-    for node in scene.graph.nodes_geometry:
-        pose, geom = scene.graph[node]
-        out[node] = trimesh.transform_points(scene.geometry[geom].vertices, pose)
-    return out
-
-
 def _commit_manifest(client: Client, asset_id: uuid.UUID, manifest: VersionManifest) -> int:
     """Commit a hand-made manifest as the asset's next version (its GLB is version 1's)."""
     rt = client.rt
@@ -132,7 +124,7 @@ def test_glb_with_three_nodes_imports_as_three_parts_with_their_transforms(
     # export and reload: the same geometry in the world frame, one node per part
     out = client.export(info.asset_id, tmp_path / "trio.glb")
     reloaded = trimesh.load(out, file_type="glb", process=False)
-    got = _world_vertices(reloaded)
+    got = world_vertices(reloaded)
     assert sorted(got) == ["part_000", "part_001", "part_002"]
     for i, (mesh, pose) in enumerate(zip(meshes, poses, strict=True)):
         want = trimesh.transform_points(mesh.vertices, pose)

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import gzip
-import io
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
-from numpy.typing import NDArray
 
+from tests.unit.scenes import world_vertices
 from worker.client import Client
 from worker.config import Settings
 from worker.pipeline.importer import components, load_mesh_file, split_parts
@@ -61,22 +60,13 @@ def test_components_of_an_ordinary_mesh_are_what_trimesh_merges() -> None:
     np.testing.assert_array_equal(part.faces, merged.faces)
 
 
-def _world(glb: bytes) -> dict[str, NDArray[np.float64]]:
-    scene = trimesh.load(io.BytesIO(glb), file_type="glb", process=False)
-    out = {}
-    for node in scene.graph.nodes_geometry:
-        pose, geometry = scene.graph[node]
-        out[node] = trimesh.transform_points(scene.geometry[geometry].vertices, pose)
-    return out
-
-
 def test_import_of_a_mesh_at_huge_coordinates(settings: Settings, tmp_path: Path) -> None:
     """The version has the two boxes as parts, and its GLB holds them where they are."""
     mesh = _two_boxes(1.0, 2e11)
     client = Client(settings)
     info = client.import_mesh(_obj(mesh), filename="far.obj")
     assert (info.parts, info.faces) == (2, 24)
-    world = _world(client.export(info.asset_id, tmp_path / "far.glb").read_bytes())
+    world = world_vertices(client.export(info.asset_id, tmp_path / "far.glb").read_bytes())
     assert sorted(world) == ["part_000", "part_001"]
     lows = sorted(float(v[:, 0].min()) for v in world.values())
     np.testing.assert_allclose(lows, [2e11 - 0.5, 2e11 + 2.5], rtol=0, atol=1e-4)

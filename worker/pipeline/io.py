@@ -159,12 +159,7 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
     points = np.ascontiguousarray(cloud.points, dtype=np.float64)
     n = int(points.shape[0])
 
-    bad = int(np.count_nonzero(~np.isfinite(points)))
-    if bad:
-        raise InvalidPrompt(f"prompt has {bad} NaN/inf coordinates")
-    largest = float(np.max(np.abs(points))) if points.size else 0.0
-    if largest > MAX_ABS_COORDINATE:
-        raise InvalidPrompt(f"prompt has {beyond_bound(points, largest)}")
+    largest = _check_coordinates(points, "prompt", "coordinates")
     if n < max(limits.min_points, 1):
         raise InvalidPrompt(
             f"prompt has {n} points; at least {max(limits.min_points, 1)} are needed"
@@ -919,14 +914,22 @@ def mesh_file_problem(data: bytes, fmt: str) -> str | None:
     return None
 
 
+def _check_coordinates(values: FloatArray, what: str, noun: str) -> float:
+    """Refuse NaN/inf ``values`` (n,3) and any beyond ±``MAX_ABS_COORDINATE``; the message
+    starts with ``what`` (the prompt, an OBJ mesh) and counts ``noun``. Returns the
+    largest |value|."""
+    bad = int(np.count_nonzero(~np.isfinite(values)))
+    if bad:
+        raise InvalidPrompt(f"{what} has {bad} NaN/inf {noun}")
+    largest = float(np.max(np.abs(values))) if values.size else 0.0
+    if largest > MAX_ABS_COORDINATE:
+        raise InvalidPrompt(f"{what} has {beyond_bound(values, largest)}")
+    return largest
+
+
 def _check_mesh_vertices(vertices: FloatArray, fmt: str) -> None:
     """Refuse NaN/inf vertex coordinates and any beyond ±``MAX_ABS_COORDINATE``."""
-    bad = int(np.count_nonzero(~np.isfinite(vertices)))
-    if bad:
-        raise InvalidPrompt(f"{fmt} mesh has {bad} NaN/inf vertex coordinates")
-    largest = float(np.max(np.abs(vertices))) if vertices.size else 0.0
-    if largest > MAX_ABS_COORDINATE:
-        raise InvalidPrompt(f"{fmt} mesh has {beyond_bound(vertices, largest)}")
+    _check_coordinates(vertices, f"{fmt} mesh", "vertex coordinates")
 
 
 def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
