@@ -796,23 +796,24 @@ def finalize(
         # a key the join did not find (no parts, or unrecorded): asked for, or NotFound
         refs.update(repo.blob_refs(s, [k for k in wanted if k not in refs]))
         seg_ref = refs[seg_key] if seg_key else None
+        if asset_id is None:
+            raise MeshragError(f"job {job_id} has no asset")
+        # a generation that failed fails the job before it is shown as retrieving
+        kept = [PartManifest.model_validate(k) for k in (edit or {}).get("kept", [])]
+        if not parts and not kept:
+            raise GenerationFailed("segmentation produced no parts", stage=Stage.generate)
+        ok = [p for p in parts if p[5] == "done" and p[4]]
+        failed = [p for p in parts if p not in ok]
+        total_points = sum(p[2] for p in parts)
+        failed_points = sum(p[2] for p in failed)
+        if parts and (not ok or failed_points > MAX_FAILED_POINT_SHARE * total_points):
+            detail = "; ".join(f"part {p[0]}: {p[6] or p[5]}" for p in failed[:5])
+            raise GenerationFailed(
+                f"{len(failed)} of {len(parts)} parts failed to generate "
+                f"({failed_points} of {total_points} points): {detail}",
+                stage=Stage.generate,
+            )
         repo.start_stage(s, job_id, Stage.retrieve, 0.0)
-    if asset_id is None:
-        raise MeshragError(f"job {job_id} has no asset")
-    kept = [PartManifest.model_validate(k) for k in (edit or {}).get("kept", [])]
-    if not parts and not kept:
-        raise GenerationFailed("segmentation produced no parts", stage=Stage.generate)
-    ok = [p for p in parts if p[5] == "done" and p[4]]
-    failed = [p for p in parts if p not in ok]
-    total_points = sum(p[2] for p in parts)
-    failed_points = sum(p[2] for p in failed)
-    if parts and (not ok or failed_points > MAX_FAILED_POINT_SHARE * total_points):
-        detail = "; ".join(f"part {p[0]}: {p[6] or p[5]}" for p in failed[:5])
-        raise GenerationFailed(
-            f"{len(failed)} of {len(parts)} parts failed to generate "
-            f"({failed_points} of {total_points} points): {detail}",
-            stage=Stage.generate,
-        )
 
     if on_progress is not None:
         on_progress(Stage.retrieve, 0.0)

@@ -104,6 +104,8 @@ def test_a_part_that_keeps_killing_its_worker_is_given_up(rt: Runtime, chair_ply
     assert "interrupted 2 times" in out["parts"][0]["error"]
     with pytest.raises(Exception, match="parts failed to generate"):
         service.finalize(rt, job_id)
+    with rt.db.session() as s:  # failed in generation: not shown as retrieving
+        assert s.get(Job, job_id).stage == "generate"  # type: ignore[union-attr]
 
 
 def test_the_reaper_requeues_then_fails_stale_jobs(rt: Runtime, chair_ply: Path) -> None:
