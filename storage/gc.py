@@ -67,13 +67,12 @@ def _may_run(job: Job) -> bool:
 
 def live_keys(session: Session, read: Callable[[str], bytes]) -> set[str]:
     """The keys something refers to (see the module docstring); ``read(key)`` gives a
-    manifest's bytes (NotFound and CorruptBlob propagate: the collection must stop)."""
+    manifest's bytes (NotFound and CorruptBlob propagate: the collection must stop).
+
+    The jobs that may run are read first, the versions after: a job that finishes in
+    between has its version read (each SELECT sees what is committed when it runs), where
+    the other order would miss it in both."""
     live: set[str] = set()
-    for mesh, manifest in session.execute(
-        select(AssetVersion.mesh_key, AssetVersion.manifest_key)
-    ).all():
-        live.update((mesh, manifest))
-        live.update(keys_in(json.loads(read(manifest))))
     unfinished = [
         j
         for j in session.scalars(
@@ -95,6 +94,11 @@ def live_keys(session: Session, read: Callable[[str], bytes]) -> set[str]:
             select(Part.points_key, Part.mesh_key).where(Part.job_id.in_(ids[start : start + 500]))
         ).all()
         live.update(k for row in rows for k in row if k)
+    for mesh, manifest in session.execute(
+        select(AssetVersion.mesh_key, AssetVersion.manifest_key)
+    ).all():
+        live.update((mesh, manifest))
+        live.update(keys_in(json.loads(read(manifest))))
     return live
 
 
@@ -153,9 +157,10 @@ def collect(
                 continue
             blobs.delete(key)
         out.deleted.append(key)
-    if out.deleted and not dry_run:
+    # rows of the blobs still gone (one put again meanwhile keeps its file and its row)
+    gone = [k for k in out.deleted if blobs.written_at(k) is None] if not dry_run else []
+    if gone:
         with session_scope() as s:
-            for start in range(0, len(out.deleted), 500):
-                chunk = out.deleted[start : start + 500]
-                s.execute(delete(Blob).where(Blob.key.in_(chunk)))
+            for start in range(0, len(gone), 500):
+                s.execute(delete(Blob).where(Blob.key.in_(gone[start : start + 500])))
     return out

@@ -759,12 +759,21 @@ def renew_claim(session: Session, claim: uuid.UUID) -> int:
 
 
 def release_claim(session: Session, claim: uuid.UUID) -> None:
-    """Give back the parts ``claim`` still holds (its call failed before writing them)."""
+    """Give back the parts ``claim`` still holds (its call failed before writing them):
+    pending again, unless their job has ended meanwhile (canceled, failed): then failed,
+    not generated, as :func:`_end_job` leaves its other parts."""
+    now = utcnow()
+    p, j = PARTS.c, JOBS.c
+    held = and_(p.claim == claim, p.status == CLAIMED)
     session.execute(
-        update(Part)
-        .where(Part.claim == claim, Part.status == CLAIMED)
-        .values(status="pending", claimed_at=None, updated_at=utcnow())
+        update(PARTS)
+        .where(held, p.job_id.in_(select(j.id).where(j.status.in_(FINISHED))))
+        .values(status="failed", error="not generated: the job had ended", updated_at=now)
     )
+    session.execute(
+        update(PARTS).where(held).values(status="pending", claimed_at=None, updated_at=now)
+    )
+    _expire_loaded(session, Part)
 
 
 def finish_claimed(

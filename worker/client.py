@@ -592,9 +592,7 @@ class Client:
         )
 
     @_answers
-    def collect_garbage(
-        self, older_than_s: float = 86400.0, *, dry_run: bool = False
-    ) -> Collected:
+    def collect_garbage(self, older_than_s: float = 86400.0, *, dry_run: bool = False) -> Collected:
         """Delete the blobs no version and no job that may still run refers to, last
         written more than ``older_than_s`` ago (``storage.gc``); returns what was found
         (:class:`storage.gc.Collected`). Reads every version's manifest."""
@@ -808,20 +806,18 @@ def _convert_glb(glb: bytes, fmt: str) -> bytes:
     placed) or PLY (one mesh: the format has no objects)."""
     import io
 
+    import numpy as np
     import trimesh
 
+    from worker.pipeline.assemble import export_scene
+    from worker.pipeline.types import MeshData
+
     scene: Any = trimesh.load(io.BytesIO(glb), file_type="glb")
-    if fmt == "obj":
-        placed = trimesh.Scene()
-        for node in sorted(scene.graph.nodes_geometry, key=_part_order):
-            transform, geometry = scene.graph[node]
-            part = scene.geometry[geometry].copy()
-            part.apply_transform(transform)
-            placed.add_geometry(part, node_name=node, geom_name=node)
-        data = placed.export(file_type="obj")
-    else:
-        mesh = (
-            scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
-        )
-        data = mesh.export(file_type=fmt)
-    return data if isinstance(data, bytes) else str(data).encode()
+    nodes = sorted(scene.graph.nodes_geometry, key=_part_order)
+    parts = []
+    for node in nodes:  # world vertices in doubles: the node matrix holds the offset
+        transform, geometry = scene.graph[node]
+        mesh = scene.geometry[geometry]
+        vertices = trimesh.transform_points(np.asarray(mesh.vertices, np.float64), transform)
+        parts.append(MeshData(vertices, np.asarray(mesh.faces, np.int64)))
+    return export_scene(parts, fmt, names=nodes)

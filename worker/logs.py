@@ -41,7 +41,10 @@ class JobFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         job = current_job.get()
         if job is None and record.name.startswith("celery"):
-            found = _TASK_ID.search(record.getMessage())
+            try:
+                found = _TASK_ID.search(record.getMessage())
+            except Exception:  # arguments that do not fit the format: the handler says so
+                found = None
             job = found.group(1) if found else None
         record.job = job
         return True

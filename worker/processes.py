@@ -24,10 +24,11 @@ PROC = Path("/proc")
 
 def _start_ticks(pid: int) -> str | None:
     """The process's start time (``/proc/<pid>/stat`` field 22) or None when there is no
-    such process, or it has ended and only its exit status is left (a zombie)."""
+    such process, or it has ended and only its exit status is left (a zombie), or /proc
+    does not show it to this user (``hidepid``: :func:`runner_alive` asks the kernel)."""
     try:
         stat = (PROC / str(pid) / "stat").read_text()
-    except (FileNotFoundError, ProcessLookupError):
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
         return None
     fields = stat.rpartition(")")[2].split()  # after the command name, which may hold spaces
     if not fields or fields[0] in ("Z", "X"):
@@ -70,11 +71,30 @@ def runner_alive(runner: str) -> bool | None:
         return None
     pid = int(pid_text)
     if start:
-        return _start_ticks(pid) == start
+        ticks = _start_ticks(pid)
+        if ticks is not None:
+            return ticks == start  # another start time: the pid was reused
+        if _exists(pid):  # a process /proc hides from this user (hidepid), or a zombie
+            return None if not _zombie(pid) else False
+        return False
+    return _exists(pid)
+
+
+def _exists(pid: int) -> bool:
+    """Whether the kernel has a process ``pid`` (any user's, a zombie included)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:  # someone else's process has that pid now
+    except PermissionError:  # another user's process
         return True
     return True
+
+
+def _zombie(pid: int) -> bool:
+    """Whether ``pid`` has ended and only its exit status is left (readable /proc only)."""
+    try:
+        fields = (PROC / str(pid) / "stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return False
+    return bool(fields) and fields[0] in ("Z", "X")

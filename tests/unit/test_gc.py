@@ -133,3 +133,41 @@ def test_cli_gc(home: Path, capsys: pytest.CaptureFixture[str]) -> None:
         main(["gc", "--older-than", "0.5"])
     assert usage.value.code == 2
     assert "out of range (at least 1.0)" in capsys.readouterr().err
+
+
+def test_a_job_that_finishes_while_the_versions_are_read_keeps_its_blobs(
+    client: Client, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The queued job's old prompt is live while the job may run, and once it finishes,
+    through the version it made: the collection reads the jobs before the versions, so a
+    job finishing in between is seen in one or the other (the other order missed both)."""
+    from storage import repo
+
+    store = client.rt.blobs
+    assert isinstance(store, LocalBlobStore)
+    st = client.wait(client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply))), 120)
+    assert st.state is JobState.succeeded and st.result is not None
+    asset = st.result.asset_id
+    old_prompt = client.upload_prompt(chair_ply.read_bytes() + b"\n", filename="old.ply")
+    job, _ = client._insert_job(GenerateRequest(prompt=old_prompt, asset_id=asset, seed=9))
+    _age(store, 2 * DAY)
+    read = store.get
+    finished: list[int] = []
+
+    def get_and_finish_the_job(key: object) -> bytes:
+        if not finished:  # the job commits its version while the manifests are read
+            glb = store.put(b"the job's GLB")
+            manifest = store.put(json.dumps({"prompt": old_prompt.blob.model_dump()}).encode())
+            with client.rt.db.session() as s:
+                v = repo.commit_version(
+                    s, asset_id=asset, job_id=job, write_blobs=lambda n, p: (glb, manifest),
+                    stats={}, message=None,
+                )  # fmt: skip
+                finished.append(v.number)
+                repo.finish_job(s, job, {})
+        return read(key)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(store, "get", get_and_finish_the_job)
+    client.collect_garbage(DAY)
+    assert finished == [2] and client.status(job).state is JobState.succeeded
+    assert store.exists(old_prompt.blob.key)

@@ -72,6 +72,13 @@ def test_import_of_a_mesh_at_huge_coordinates(settings: Settings, tmp_path: Path
     np.testing.assert_allclose(lows, [2e11 - 0.5, 2e11 + 2.5], rtol=0, atol=1e-4)
     for vertices in world.values():
         np.testing.assert_allclose(np.ptp(vertices, axis=0), 1.0, atol=1e-4)
+    # exported as PLY and OBJ (through the GLB), the boxes are still where they are: PLY
+    # was written by trimesh in 32-bit floats, which are 16384 apart at 2e11
+    for fmt in ("ply", "obj"):
+        path = client.export(info.asset_id, tmp_path / f"far.{fmt}")
+        out = trimesh.load(path, force="mesh", process=False)  # its merge overflows here
+        np.testing.assert_allclose(out.bounds[:, 0], [2e11 - 0.5, 2e11 + 3.5], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(np.ptp(out.vertices[:, 1:], axis=0), 1.0, atol=1e-4)
 
 
 def test_import_beyond_the_bound_names_it() -> None:

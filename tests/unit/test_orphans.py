@@ -98,3 +98,21 @@ def test_runners_are_told_apart_by_host_pid_namespace_and_start_time() -> None:
 @pytest.mark.parametrize("runner", ["", "garbage", "host:notapid::"])
 def test_a_runner_this_process_cannot_read_is_not_called_dead(runner: str) -> None:
     assert processes.runner_alive(runner) is None
+
+
+def test_a_process_proc_hides_is_not_called_dead(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With /proc mounted ``hidepid`` another user's process has no readable stat: the
+    kernel still knows it, so "cannot tell" (None), not dead (a reap by another user
+    would have failed a job that still runs); a pid the kernel does not know is dead."""
+    host, pid, namespace, start = processes.this_runner().split(":")
+    if not start:
+        pytest.skip("no /proc here")
+    monkeypatch.setattr(processes, "_start_ticks", lambda pid: None)
+    assert processes.runner_alive(f"{host}:{pid}:{namespace}:{start}") is None
+    ended = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert processes.runner_alive(f"{host}:{int(ended.stdout)}:{namespace}:{start}") is False

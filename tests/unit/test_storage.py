@@ -274,8 +274,9 @@ def test_a_job_that_ends_unsucceeded_leaves_no_part_pending(db: Database, end: s
         repo.add_parts(s, job_id, rows)
     with db.session() as s:
         repo.start_stage(s, job_id, "generate")
+        claimed_by = uuid.uuid4()
         claimed = repo.claim_parts(
-            s, job_id=job_id, batch=0, pool="p", limit=1, claim=uuid.uuid4(), worker="w",
+            s, job_id=job_id, batch=0, pool="p", limit=1, claim=claimed_by, worker="w",
             lease_cutoff=repo.utcnow(), fill=False,
         )  # fmt: skip
         assert [c.index for c in claimed] == [0]
@@ -292,3 +293,8 @@ def test_a_job_that_ends_unsucceeded_leaves_no_part_pending(db: Database, end: s
         1: ("failed", f"not generated: the job was {state}"),
         2: ("failed", f"not generated: the job was {state}"),
     }
+    with db.session() as s:  # the worker's call then fails, and gives its claim back
+        repo.release_claim(s, claimed_by)
+    with db.session() as s:
+        part = next(p for p in repo.parts_of(s, job_id) if p.index == 0)
+        assert (part.status, part.error) == ("failed", "not generated: the job had ended")

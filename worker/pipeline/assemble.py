@@ -46,8 +46,9 @@ def export_scene(
     floats, so each part's vertices are stored relative to :func:`scene_centre` and the
     node's matrix (JSON doubles) translates them back: world coordinates keep float64
     precision far from the origin, and 32-bit precision relative to the object's size.
-    OBJ (decimal text) and PLY (binary, double positions, as :func:`mesh_to_ply`) hold the
-    concatenated mesh in world coordinates.
+    OBJ (decimal text) holds one object per part, PLY (binary, double positions, as
+    :func:`mesh_to_ply`) the concatenated mesh (the format has no objects), both in world
+    coordinates.
     """
     import trimesh
 
@@ -75,9 +76,11 @@ def export_scene(
                 ),
             )
         )
-    else:
-        merged: Any = trimesh.util.concatenate([_trimesh(p) for p in parts])
-        data = merged.export(file_type=fmt)
+    else:  # OBJ: one object per part, named, in order (decimal text keeps the precision)
+        placed = trimesh.Scene()
+        for name, part in zip(names, parts, strict=True):
+            placed.add_geometry(_trimesh(part), node_name=name, geom_name=name)
+        data = placed.export(file_type=fmt)
     return data if isinstance(data, bytes) else str(data).encode()
 
 
