@@ -643,6 +643,53 @@ def test_safetensors_is_optional(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         GENERATORS.get("bpt").build({"weights": str(tmp_path), "device": "cpu"})
 
 
+def test_a_safetensors_file_is_told_by_its_bytes_not_its_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """MeshAnything V2's released ``350m.pth`` is safetensors data (upstream reads it with
+    ``safetensors.torch.load_model``): read as such, not refused by torch.load."""
+    import struct
+
+    from worker.pipeline.generate.autoregressive import is_safetensors, read_checkpoint
+
+    header = json.dumps({"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}).encode()
+    header += b" " * (-len(header) % 8)
+    released = tmp_path / "350m.pth"
+    released.write_bytes(struct.pack("<Q", len(header)) + header + bytes(8))
+    torch.save({"w": torch.zeros(2)}, tmp_path / "plain.pth")
+    assert is_safetensors(released) and not is_safetensors(tmp_path / "plain.pth")
+    monkeypatch.setitem(sys.modules, "safetensors", None)
+    monkeypatch.setitem(sys.modules, "safetensors.torch", None)
+    with pytest.raises(ModelUnavailable, match=r"350m\.pth holds safetensors data but the safe"):
+        read_checkpoint(released)
+    assert list(read_checkpoint(tmp_path / "plain.pth").state) == ["w"]
+
+
+class LossScaler:  # what DeepSpeed pickles into a training checkpoint (a stand-in here)
+    def __init__(self) -> None:
+        self.cur_scale = 2.0**16
+
+
+def test_a_checkpoint_pickling_training_objects_loads_its_tensors_and_runs_no_code(
+    tmp_path: Path,
+) -> None:
+    """BPT's released file pickles DeepSpeed objects beside ``model`` (Hunyuan3D-2
+    allowlists them to load it): their classes become inert stand-ins, scoped to the
+    load, and the tensors load with weights_only=True; a refused torch global is still
+    refused."""
+    from worker.pipeline.generate.autoregressive import StandIn, read_checkpoint
+
+    package = {"model": {"sos_token": torch.ones(4)}, "scaler": LossScaler(), "version": "1"}
+    torch.save(package, tmp_path / "bpt-8-16-500m.pt")
+    checkpoint = read_checkpoint(tmp_path / "bpt-8-16-500m.pt")
+    assert list(checkpoint.state) == ["sos_token"]
+    assert torch.equal(checkpoint.state["sos_token"], torch.ones(4))
+    assert isinstance(checkpoint.extra["scaler"], StandIn)
+    assert not hasattr(checkpoint.extra["scaler"], "cur_scale")  # nothing of it was kept
+    with pytest.raises(Exception, match="was not an allowed global"):
+        torch.load(tmp_path / "bpt-8-16-500m.pt", weights_only=True)  # the scope ended
+
+
 def test_cuda_is_requested_by_default_and_its_absence_is_explained(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -743,3 +790,71 @@ def test_greedy_rows_of_a_shared_generator_network_stay_batched() -> None:
     config = BptConfig(device="cpu", weights=None, temperature=0.0, max_new_tokens=12)
     bpt.BptGenerator(config, network=network).generate(PARTS, seeds=[3, 11, 4])
     assert network.calls == [3]
+
+
+class HalfPrecisionMeshTransformer:
+    """Samples as upstream BPT's ``MeshTransformer.generate`` does, in float16 (its CUDA
+    dtype): logits filtered by ``filter_logits_fn``, divided by the temperature, softmax,
+    multinomial; ``return_codes`` rows, -1 from the first EOS on."""
+
+    def __init__(self, logits: torch.Tensor) -> None:
+        self.logits = logits.half()  # (steps, vocab), the same for every row
+
+    def generate(self, *, batch_size: int, temperature: float, filter_logits_fn: Any,
+                 max_seq_len: int, **_: Any) -> torch.Tensor:  # fmt: skip
+        rows = []
+        for step in range(min(max_seq_len, len(self.logits))):
+            logits = self.logits[step].expand(batch_size, -1)
+            probs = torch.softmax(filter_logits_fn(logits) / temperature, dim=-1)
+            rows.append(torch.multinomial(probs, 1))
+        codes = torch.cat(rows, dim=1)
+        ended = (codes == bpt.EOS).long().cumsum(dim=1) > 0
+        return codes.masked_fill(ended, -1)
+
+
+def test_greedy_bpt_picks_the_best_token_in_float16() -> None:
+    """Temperature 0 used to run upstream at 1e-4: float16 logits over about 6.6 divided
+    by it are inf, softmax gives NaN and every part failed. Now each step takes the best
+    token, and a sampled temperature still samples."""
+    steps = torch.full((4, bpt.EOS + 1), -20.0)
+    best = [7, 300, 4000]
+    for step, token in enumerate(best):
+        steps[step, token] = 12.0  # far above 6.55: the overflow needed it
+    steps[3, bpt.EOS] = 12.0
+    upstream = bpt.UpstreamBpt(HalfPrecisionMeshTransformer(steps))
+    points = torch.zeros(2, 8, 6)
+    codes = upstream.generate(
+        points, max_new_tokens=10, temperature=0.0, top_k=50, top_p=1.0, seeds=[1, 2]
+    )
+    assert codes.tolist() == [[*best, bpt.EOS]] * 2
+    sampled = upstream.generate(
+        points, max_new_tokens=10, temperature=0.5, top_k=50, top_p=1.0, seeds=[1, 2]
+    )
+    assert sampled.shape == (2, 4) and bool((sampled[:, :3] >= 0).all())
+
+
+def test_an_upstream_state_may_omit_a_tied_parameter_and_nothing_else() -> None:
+    """safetensors saves a tied tensor once (OPT's lm_head is its embedding); loading
+    must accept that, as upstream's ``safetensors.torch.load_model`` does, and still
+    refuse a state that does not fit."""
+    from torch import nn
+
+    from worker.pipeline.generate.autoregressive import load_state
+
+    class Tied(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.embed = nn.Embedding(5, 3)
+            self.lm_head = nn.Linear(3, 5, bias=False)
+            self.lm_head.weight = self.embed.weight
+            self.norm = nn.LayerNorm(3)
+
+    saved = {k: v.clone() + 1 for k, v in Tied().state_dict().items() if k != "lm_head.weight"}
+    net = Tied()
+    load_state(net, saved)
+    torch.testing.assert_close(net.lm_head.weight, saved["embed.weight"])
+    without_norm = {k: v for k, v in saved.items() if not k.startswith("norm.")}
+    with pytest.raises(RuntimeError, match=r"missing \['norm.weight', 'norm.bias'\]"):
+        load_state(Tied(), without_norm)
+    with pytest.raises(RuntimeError, match=r"unexpected \['extra'\]"):
+        load_state(Tied(), {**saved, "extra": torch.zeros(1)})

@@ -468,6 +468,18 @@ def test_sampler_params_come_from_the_config(
     assert pipeline.args("sample_slat")[0]["params"] == {"steps": 30, "cfg_strength": 2.5}
 
 
+def test_slat_guidance_defaults_to_upstreams_per_pipeline(
+    folders: tuple[Path, Path], fake_trellis: types.ModuleType
+) -> None:
+    """Upstream's examples guide the SLAT at 3.0 for images and 7.5 for text; the text
+    pipeline ran at the image value."""
+    lifter = TrellisLifter(make_config(folders))
+    lifter.lift_text("a chair", seed=0)
+    lifter.lift_images([rgba_view()], seed=0)
+    assert pipeline_of("text").args("sample_slat")[0]["params"]["cfg_strength"] == 7.5
+    assert pipeline_of("image").args("sample_slat")[0]["params"]["cfg_strength"] == 3.0
+
+
 def test_text_path(folders: tuple[Path, Path], fake_trellis: types.ModuleType) -> None:
     result = TrellisLifter(make_config(folders)).lift_text("A chair looking like an avocado.", 1)
     pipeline = pipeline_of("text")

@@ -20,6 +20,7 @@ light client never builds.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -574,7 +575,7 @@ def _safetensors(name: str, path: Path) -> Callable[..., Any]:
         import safetensors.torch as st
     except ImportError:
         raise ModelUnavailable(
-            f"{path} is a .safetensors file but the safetensors package is not installed: "
+            f"{path} holds safetensors data but the safetensors package is not installed: "
             "pip install 'safetensors>=0.4', or use a .pt/.bin checkpoint"
         ) from None
     fn: Callable[..., Any] = getattr(st, name)
@@ -601,14 +602,79 @@ def checkpoint_file(path: Path) -> Path:
     )
 
 
+def is_safetensors(file: Path) -> bool:
+    """Whether ``file`` holds safetensors data, whatever its name (MeshAnything V2's
+    released ``350m.pth`` is one): a little-endian u64 header length, then a JSON header."""
+    with file.open("rb") as fh:
+        head = fh.read(9)
+    if len(head) < 9 or head[8:9] != b"{":
+        return False
+    return 0 < int.from_bytes(head[:8], "little") <= file.stat().st_size - 8
+
+
+#: a refused global, as torch's weights-only unpickler names it
+_REFUSED_GLOBAL = re.compile(r"GLOBAL ([\w.]+) was not an allowed global")
+#: at most this many stand-ins per checkpoint (each costs one more read of the file)
+MAX_STAND_INS = 32
+
+
+class StandIn:
+    """An inert stand-in for a class a checkpoint pickles beside its tensors (DeepSpeed's
+    loss scaler and stage enum in BPT's released file): made with any arguments, it keeps
+    nothing, and its module is never imported."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __setstate__(self, state: Any) -> None:
+        pass
+
+
+def load_torch_file(file: Path) -> Any:
+    """``torch.load(file, weights_only=True)``, with the non-torch classes it refuses read
+    as :class:`StandIn` subclasses (scoped to this call; no checkpoint code ever runs, and
+    the tensors load as they are). A refused torch global is an error as it was."""
+    import pickle
+
+    stand_ins: list[Any] = []
+    while True:
+        try:
+            with torch.serialization.safe_globals(stand_ins):
+                return torch.load(file, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            found = _REFUSED_GLOBAL.search(str(exc))
+            name = found.group(1) if found else None
+            if name is None or name.startswith("torch") or len(stand_ins) >= MAX_STAND_INS:
+                raise
+            stand_ins.append((type(name.rsplit(".", 1)[-1], (StandIn,), {}), name))
+
+
+def load_state(network: Any, state: dict[str, torch.Tensor]) -> None:
+    """``network.load_state_dict(state)``, strict but for tied parameters: a key the file
+    lacks is fine when its parameter shares storage with one the file has (an OPT
+    ``lm_head`` tied to its embedding, which safetensors saves once, as upstream's
+    ``safetensors.torch.load_model`` allows). Any other missing or unexpected key raises."""
+    result = network.load_state_dict(state, strict=False)
+    params = dict(network.state_dict(keep_vars=True))
+    loaded = {params[k].data_ptr() for k in state if k in params}
+    missing = [k for k in result.missing_keys if params[k].data_ptr() not in loaded]
+    if missing or result.unexpected_keys:
+        raise RuntimeError(
+            f"the checkpoint does not fit the network: missing {missing[:8]}, "
+            f"unexpected {list(result.unexpected_keys)[:8]}"
+        )
+
+
 def read_checkpoint(path: Path) -> Checkpoint:
     """Tensors (and the meshrag architecture, if any) from a weights file or directory.
 
-    torch files load with ``weights_only=True``: no code in a checkpoint ever runs. A torch
-    file may hold the state dict itself, or a dict with it under ``state_dict``/``model``.
+    A safetensors file is told by its bytes, not its name. torch files load with
+    ``weights_only=True`` (:func:`load_torch_file`): no code in a checkpoint ever runs. A
+    torch file may hold the state dict itself, or a dict with it under
+    ``state_dict``/``model``.
     """
     file = checkpoint_file(path)
-    if file.suffix == ".safetensors":
+    if file.suffix == ".safetensors" or is_safetensors(file):
         safe_open = _safetensors("safe_open", file)
         with safe_open(str(file), framework="pt") as f:
             meta = f.metadata() or {}
@@ -616,7 +682,7 @@ def read_checkpoint(path: Path) -> Checkpoint:
         arch = json.loads(meta["architecture"]) if meta.get("format") == CHECKPOINT_FORMAT else None
         return Checkpoint(file, state, arch)
     try:
-        raw = torch.load(file, map_location="cpu", weights_only=True)
+        raw = load_torch_file(file)
     except Exception as exc:
         raise ModelUnavailable(
             f"cannot read {file} as a torch checkpoint with weights_only=True: "

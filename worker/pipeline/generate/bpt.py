@@ -37,6 +37,7 @@ from worker.pipeline.generate.autoregressive import (
     TokenMeshGenerator,
     TokenNetwork,
     filter_logits,
+    load_state,
 )
 from worker.pipeline.types import FloatArray, IntArray
 
@@ -148,8 +149,10 @@ class UpstreamBpt:
     and the other seeds are ignored: with temperature > 0 (BPT's default 0.5) a row's tokens
     depend on the rows batched with it (and on its position), unless config ``isolate_rows``
     has the generator call this adapter one row at a time (``shares_rng``). Temperature 0
-    runs upstream at 1e-4, as good as greedy: a row's tokens then do not depend on its
-    batch, barring near-ties.
+    is greedy: the logits filter keeps only each row's best token and upstream samples at
+    temperature 1 (dividing by a tiny temperature overflows float16 logits, the CUDA
+    default, to inf and NaN); a row's tokens then do not depend on its batch. Filtering
+    runs in float32.
     """
 
     #: one generator for the whole batch: with ``isolate_rows`` the generator runs sampled
@@ -172,14 +175,19 @@ class UpstreamBpt:
     ) -> torch.Tensor:
         """points : (b,n,6) -> (b,t) long; only ``seeds[0]`` is used (see the class)."""
         torch.manual_seed(seeds[0])
+        greedy = temperature <= 0
 
         def keep(logits: torch.Tensor) -> torch.Tensor:
+            logits = logits.float()
+            if greedy:  # the best token only: upstream's sampling then picks it
+                best = logits.argmax(dim=-1, keepdim=True)
+                return torch.full_like(logits, float("-inf")).scatter(-1, best, 0.0)
             return filter_logits(logits, top_k, top_p)
 
         codes: torch.Tensor = self.net.generate(
             batch_size=points.shape[0],
             pc=points,
-            temperature=max(temperature, 1e-4),  # upstream divides by it: ~greedy at 0
+            temperature=1.0 if greedy else temperature,  # upstream divides by it
             filter_logits_fn=keep,
             filter_kwargs={},
             return_codes=True,
@@ -216,7 +224,7 @@ def _upstream_network(checkpoint: Checkpoint) -> UpstreamBpt:
             encoder_name="miche-256-feature",
             encoder_freeze=False,
         )
-        net.load_state_dict(checkpoint.state, strict=True)
+        load_state(net, checkpoint.state)
     except Exception as exc:
         raise ModelUnavailable(
             f"{PLUGIN}: cannot build upstream MeshTransformer from {checkpoint.path} "

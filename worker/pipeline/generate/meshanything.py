@@ -36,6 +36,7 @@ from worker.pipeline.generate.autoregressive import (
     ModelUnavailable,
     TokenMeshGenerator,
     TokenNetwork,
+    load_state,
 )
 from worker.pipeline.plugins import hub_offline
 from worker.pipeline.types import FloatArray, IntArray
@@ -172,7 +173,7 @@ def _upstream_network(checkpoint: Checkpoint) -> UpstreamMeshAnything:
     try:
         with hub_offline():  # its constructor reads facebook/opt-350m's config: cache only
             net = MeshAnythingV2()
-        net.load_state_dict(checkpoint.state, strict=True)
+        load_state(net, checkpoint.state)
     except Exception as exc:
         raise ModelUnavailable(
             f"{PLUGIN}: cannot build upstream MeshAnythingV2 from {checkpoint.path} "

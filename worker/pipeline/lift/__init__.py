@@ -138,7 +138,13 @@ class TrellisConfig(_GridConfig):
     sparse_structure_steps: int = Field(default=12, ge=1, le=100)
     sparse_structure_cfg: float = Field(default=7.5, ge=0.0, le=20.0)
     slat_steps: int = Field(default=12, ge=1, le=100)
-    slat_cfg: float = Field(default=3.0, ge=0.0, le=20.0)
+    slat_cfg: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=20.0,
+        description="SLAT guidance strength; default as upstream's examples: 3.0 for images, "
+        "7.5 for text",
+    )
     multi_image_mode: Literal["stochastic", "multidiffusion"] = "stochastic"
 
 

@@ -101,6 +101,8 @@ _PIPELINES: dict[tuple[PipelineKind, str, str], Any] = {}
 _LOAD_LOCK = threading.Lock()
 # inject_sampler_multi_image swaps a method on the shared sampler: one lift at a time.
 _RUN_LOCK = threading.Lock()
+#: upstream's SLAT guidance per pipeline (its example.py and example_text.py)
+SLAT_CFG = {"image": 3.0, "text": 7.5}
 
 
 def model_folder(path: Path | None, kind: PipelineKind) -> Path:
@@ -263,7 +265,7 @@ class TrellisLifter:
             if len(prepared) == 1:
                 torch.manual_seed(seed)
                 structure, coords = self._sparse_structure(pipeline, cond)
-                slat = pipeline.sample_slat(cond, coords, sampler_params=self._slat_params())
+                slat = pipeline.sample_slat(cond, coords, sampler_params=self._slat_params("image"))
             else:
                 # as run_multi_image: one unconditional row serves every view
                 cond["neg_cond"] = cond["neg_cond"][:1]
@@ -277,7 +279,9 @@ class TrellisLifter:
                 with pipeline.inject_sampler_multi_image(
                     "slat_sampler", k, self.config.slat_steps, mode=mode
                 ):
-                    slat = pipeline.sample_slat(cond, coords, sampler_params=self._slat_params())
+                    slat = pipeline.sample_slat(
+                        cond, coords, sampler_params=self._slat_params("image")
+                    )
             surface = self._surface(pipeline, slat)
         meta: dict[str, str | float | int] = {
             "model": _MODELS["image"].name,
@@ -297,7 +301,7 @@ class TrellisLifter:
             cond = pipeline.get_cond([text])
             torch.manual_seed(seed)
             structure, coords = self._sparse_structure(pipeline, cond)
-            slat = pipeline.sample_slat(cond, coords, sampler_params=self._slat_params())
+            slat = pipeline.sample_slat(cond, coords, sampler_params=self._slat_params("text"))
             surface = self._surface(pipeline, slat)
         meta: dict[str, str | float | int] = {
             "model": _MODELS["text"].name,
@@ -311,8 +315,14 @@ class TrellisLifter:
         c = self.config
         return {"steps": c.sparse_structure_steps, "cfg_strength": c.sparse_structure_cfg}
 
-    def _slat_params(self) -> dict[str, float | int]:
-        return {"steps": self.config.slat_steps, "cfg_strength": self.config.slat_cfg}
+    def _slat_params(self, kind: str) -> dict[str, float | int]:
+        """The SLAT sampler's steps and guidance (``kind`` image or text: the default
+        guidance is upstream's for that pipeline, :data:`SLAT_CFG`)."""
+        cfg = self.config.slat_cfg
+        return {
+            "steps": self.config.slat_steps,
+            "cfg_strength": SLAT_CFG[kind] if cfg is None else cfg,
+        }
 
     def _sparse_structure(self, pipeline: Any, cond: dict[str, Any]) -> tuple[SparseStructure, Any]:
         """(our structure on config.resolution, upstream's coords tensor for the SLAT)."""
