@@ -32,7 +32,7 @@ from typing import Any
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from schemas.errors import ErrorCode
+from schemas.errors import ErrorCode, NotFound
 from schemas.jobs import JobState
 from storage.blobs import BlobStore
 from storage.models import AssetVersion, Blob, Job, Part
@@ -94,11 +94,24 @@ def live_keys(session: Session, read: Callable[[str], bytes]) -> set[str]:
             select(Part.points_key, Part.mesh_key).where(Part.job_id.in_(ids[start : start + 500]))
         ).all()
         live.update(k for row in rows for k in row if k)
-    for mesh, manifest in session.execute(
-        select(AssetVersion.mesh_key, AssetVersion.manifest_key)
+    for asset_id, number, mesh, manifest in session.execute(
+        select(
+            AssetVersion.asset_id,
+            AssetVersion.number,
+            AssetVersion.mesh_key,
+            AssetVersion.manifest_key,
+        )
     ).all():
         live.update((mesh, manifest))
-        live.update(keys_in(json.loads(read(manifest))))
+        try:
+            data = read(manifest)
+        except NotFound:
+            raise NotFound(
+                f"version {number} of asset {asset_id}: its manifest blob {manifest} is "
+                "missing, so what the version refers to is unknown; gc deletes nothing "
+                "until it is restored (or the version removed)"
+            ) from None
+        live.update(keys_in(json.loads(data)))
     return live
 
 
@@ -160,7 +173,12 @@ def collect(
     # rows of the blobs still gone (one put again meanwhile keeps its file and its row)
     gone = [k for k in out.deleted if blobs.written_at(k) is None] if not dry_run else []
     if gone:
-        with session_scope() as s:
+        versions = select(AssetVersion.mesh_key).union(select(AssetVersion.manifest_key))
+        with session_scope() as s:  # a version committed meanwhile keeps its rows
             for start in range(0, len(gone), 500):
-                s.execute(delete(Blob).where(Blob.key.in_(gone[start : start + 500])))
+                s.execute(
+                    delete(Blob).where(
+                        Blob.key.in_(gone[start : start + 500]), Blob.key.not_in(versions)
+                    )
+                )
     return out

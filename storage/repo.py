@@ -85,14 +85,22 @@ def blob_ref(session: Session, key: str) -> BlobRef:
 
 
 def blob_refs(session: Session, keys: Sequence[str]) -> dict[str, BlobRef]:
-    """Refs for many keys in one query; a key the database does not know is NotFound."""
+    """Refs for many keys in one query (per 500 keys); a key the database does not know is
+    NotFound."""
     wanted = set(keys)
     if not wanted:
         return {}
-    rows = session.execute(
-        select(Blob.key, Blob.size, Blob.media_type).where(Blob.key.in_(wanted))
-    ).all()
-    found = {r.key: BlobRef(key=r.key, size=r.size, media_type=r.media_type) for r in rows}
+    ordered = sorted(wanted)
+    found: dict[str, BlobRef] = {}
+    for start in range(0, len(ordered), 500):
+        rows = session.execute(
+            select(Blob.key, Blob.size, Blob.media_type).where(
+                Blob.key.in_(ordered[start : start + 500])
+            )
+        ).all()
+        found.update(
+            {r.key: BlobRef(key=r.key, size=r.size, media_type=r.media_type) for r in rows}
+        )
     missing = wanted - set(found)
     if missing:
         raise NotFound(f"blob {sorted(missing)[0]} is not recorded in the database")

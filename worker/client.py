@@ -147,6 +147,10 @@ def database_unavailable(exc: BaseException) -> Unavailable | None:
     return Unavailable(f"the database did not answer: {first}")
 
 
+#: the shortest grace :meth:`Client.collect_garbage` takes (an hour, as ``meshrag gc``)
+MIN_GC_GRACE_S = 3600.0
+
+
 def _answers(method: F) -> F:
     """Decorate a Client method: when its database (:func:`database_away`) or blob store
     did not answer, it raises Unavailable (for a web backend: 503, try again) instead of
@@ -596,8 +600,11 @@ class Client:
         """Delete the blobs no version and no job that may still run refers to, last
         written more than ``older_than_s`` ago (``storage.gc``); returns what was found
         (:class:`storage.gc.Collected`). Reads every version's manifest."""
-        if not older_than_s >= 0:
-            raise InvalidRequest(f"older_than_s must be >= 0, got {older_than_s}")
+        if not older_than_s >= MIN_GC_GRACE_S:
+            raise InvalidRequest(
+                f"older_than_s must be at least {MIN_GC_GRACE_S:.0f} (work in flight writes "
+                f"its blobs before the rows that name them), got {older_than_s}"
+            )
         return collect(self.rt.db.session, self.rt.blobs, older_than_s, dry_run=dry_run)
 
     def waiting(self, queue: str) -> int:

@@ -7,6 +7,7 @@ time on a background thread so ``submit`` still returns a job id at once.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 import uuid
@@ -52,3 +53,15 @@ class EmbeddedExecutor:
 
     def submit(self, job_id: uuid.UUID) -> Future[None]:
         return self._executor().submit(run_job, self.rt, job_id)
+
+    @classmethod
+    def _forget_after_fork(cls) -> None:
+        """In a forked child: the parent's pool is gone with its thread (a pool whose one
+        thread exists never starts another, so the child's jobs would stay queued), and
+        its lock may have been held at the fork. The child starts its own on first use."""
+        cls._lock = threading.Lock()
+        cls._pool = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=EmbeddedExecutor._forget_after_fork)

@@ -46,8 +46,16 @@ def _utc(t: datetime) -> datetime:
     return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
-def version_info(session: Session, version: AssetVersion, parent: int | None) -> VersionInfo:
-    """The wire form of one version row (``parent``: the parent's number)."""
+def version_info(
+    session: Session,
+    version: AssetVersion,
+    parent: int | None,
+    refs: dict[str, BlobRef] | None = None,
+) -> VersionInfo:
+    """The wire form of one version row (``parent``: the parent's number; ``refs``: its
+    blobs' refs when read already, else read here)."""
+    if refs is None:
+        refs = repo.blob_refs(session, [version.mesh_key, version.manifest_key])
     stats = version.stats or {}
     return VersionInfo(
         asset_id=version.asset_id,
@@ -59,8 +67,8 @@ def version_info(session: Session, version: AssetVersion, parent: int | None) ->
         message=version.message,
         parts=int(stats.get("parts", 0)),
         faces=int(stats.get("faces", 0)),
-        mesh=repo.blob_ref(session, version.mesh_key),
-        manifest=repo.blob_ref(session, version.manifest_key),
+        mesh=refs[version.mesh_key],
+        manifest=refs[version.manifest_key],
     )
 
 
@@ -69,7 +77,12 @@ def history(rt: Runtime, asset_id: uuid.UUID) -> list[VersionInfo]:
     with rt.db.session() as s:
         rows = repo.versions(s, asset_id)
         numbers = {v.id: v.number for v in rows}
-        return [version_info(s, v, numbers.get(v.parent_id) if v.parent_id else None) for v in rows]
+        # every version's blobs in one query, not two per version (history grows)
+        refs = repo.blob_refs(s, [k for v in rows for k in (v.mesh_key, v.manifest_key)])
+        return [
+            version_info(s, v, numbers.get(v.parent_id) if v.parent_id else None, refs)
+            for v in rows
+        ]
 
 
 def manifest(rt: Runtime, asset_id: uuid.UUID, number: int | None = None) -> VersionManifest:

@@ -111,7 +111,7 @@ def test_a_version_whose_manifest_is_missing_stops_the_collection(
     junk = store.put(b"junk")
     _age(store, 2 * DAY)
     store.delete(st.result.manifest.key)
-    with pytest.raises(NotFound, match=st.result.manifest.key):
+    with pytest.raises(NotFound, match=f"version 1 of asset .*{st.result.manifest.key} is miss"):
         client.collect_garbage(DAY)
     assert store.exists(junk.key)  # nothing deleted: what the version named is unknown
 
@@ -171,3 +171,42 @@ def test_a_job_that_finishes_while_the_versions_are_read_keeps_its_blobs(
     client.collect_garbage(DAY)
     assert finished == [2] and client.status(job).state is JobState.succeeded
     assert store.exists(old_prompt.blob.key)
+
+
+def test_the_row_of_a_blob_a_version_took_meanwhile_is_kept(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A version committed between a blob's delete and the rows' delete names the blob:
+    its row stays (deleting it raised a raw IntegrityError, after the files were gone)."""
+    from storage import repo
+
+    store = client.rt.blobs
+    assert isinstance(store, LocalBlobStore)
+    glb, manifest = store.put(b"a GLB"), store.put(b'{"parts": []}')
+    with client.rt.db.session() as s:
+        asset = repo.create_asset(s, "a").id
+        repo.record_blobs(s, [glb, manifest])
+    _age(store, 2 * DAY)
+    delete = store.delete
+
+    def delete_then_commit(key: str) -> None:
+        delete(key)
+        if key == glb.key:  # the version is committed now, naming the GLB just deleted
+            with client.rt.db.session() as s:
+                repo.commit_version(
+                    s, asset_id=asset, job_id=None, write_blobs=lambda n, p: (glb, manifest),
+                    stats={}, message=None,
+                )  # fmt: skip
+
+    monkeypatch.setattr(store, "delete", delete_then_commit)
+    found = client.collect_garbage(DAY)
+    assert glb.key in found.deleted
+    with client.rt.db.session() as s:
+        assert repo.blob_ref(s, glb.key).key == glb.key  # the row the version needs
+
+
+def test_the_client_refuses_a_grace_under_an_hour(client: Client) -> None:
+    from schemas.errors import InvalidRequest
+
+    with pytest.raises(InvalidRequest, match="at least 3600"):
+        client.collect_garbage(0)

@@ -452,3 +452,25 @@ def test_names_and_messages_a_database_column_cannot_hold_are_refused(client: Cl
     with pytest.raises(InvalidRequest, match=r"the message 'v\\x00': .*NUL"):
         client.revert(info.asset_id, 1, message="v\x00")
     assert _versions(client) == 1
+
+
+def test_history_reads_its_blobs_in_one_query_however_many_versions(client: Client) -> None:
+    """Two SELECTs per version made a 250-version history take 0.2–0.9 s under load."""
+    from sqlalchemy import event
+
+    info = client.import_mesh(_two_boxes_obj(), filename="boxes.obj")
+    statements: list[str] = []
+
+    @event.listens_for(client.rt.db.engine, "before_cursor_execute")
+    def count(conn: object, cursor: object, statement: str, *args: object) -> None:
+        statements.append(statement)
+
+    def run() -> int:
+        statements.clear()
+        client.history(info.asset_id)
+        return len(statements)
+
+    few = run()
+    for _ in range(10):
+        client.revert(info.asset_id, 1)
+    assert run() == few and len(client.history(info.asset_id)) == 11

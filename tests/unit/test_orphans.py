@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -116,3 +117,30 @@ def test_a_process_proc_hides_is_not_called_dead(monkeypatch: pytest.MonkeyPatch
         check=True,
     )
     assert processes.runner_alive(f"{host}:{int(ended.stdout)}:{namespace}:{start}") is False
+
+
+def test_a_forked_child_runs_the_jobs_it_submits(settings: Settings) -> None:
+    """gunicorn --preload, or multiprocessing's fork, after the parent ran a job: the
+    child inherited a thread pool whose thread it does not have, and its jobs stayed
+    queued for an hour."""
+    import multiprocessing
+
+    from worker.pipeline.samples import chair, sample_surface, write_ply
+
+    client = Client(settings)
+    cloud = client.upload_prompt(
+        write_ply(sample_surface(chair(0), 2048, seed=0)), filename="c.ply"
+    )
+    first = client.wait(client.submit(GenerateRequest(prompt=cloud, segmenter="whole")), 120)
+    assert first.state is JobState.succeeded
+
+    def child(queue: Any) -> None:
+        job = client.submit(GenerateRequest(prompt=cloud, segmenter="whole", seed=1))
+        queue.put(client.wait(job, timeout=60).state.value)
+
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=child, args=(queue,))
+    proc.start()
+    proc.join(90)
+    assert proc.exitcode == 0 and queue.get(timeout=5) == "succeeded"
