@@ -236,7 +236,48 @@ def check_edit(rt: Any, request: EditRequest) -> uuid.UUID:
     guidance = request.guidance
     if isinstance(guidance, PartOps):
         manifest = VersionManifest.model_validate_json(rt.blobs.get(manifest_key))
-        removed, _ = resolve_ops(manifest, guidance)
+        try:
+            removed, _ = resolve_ops(manifest, guidance)
+        except InvalidRequest:
+            if request.base_version == "head":
+                _check_head_moved_past(rt, request.asset_id, version.parent_id, manifest, guidance)
+            raise
         if len(removed) == len(manifest.parts) and not (guidance.add or guidance.regenerate):
             raise InvalidRequest("the edit removes every part: nothing would be left")
     return base_id
+
+
+#: how many versions back a part the head lacks is looked for (:func:`_check_head_moved_past`)
+HEAD_RACE_DEPTH = 5
+
+
+def _check_head_moved_past(
+    rt: Any,
+    asset_id: uuid.UUID,
+    parent_id: uuid.UUID | None,
+    head: VersionManifest,
+    ops: PartOps,
+) -> None:
+    """A "head" edit naming a part id the head lacks: when one of the head's last few
+    ancestors has it, the head moved after the caller read it (another edit removed or
+    regenerated the part), a Conflict (409) naming both versions, not a bad request."""
+    from storage.models import AssetVersion
+
+    known = {p.part_id for p in head.parts if p.part_id}
+    missing = [r for r in [*ops.remove, *ops.regenerate] if r not in known and not r.isdigit()]
+    for _ in range(HEAD_RACE_DEPTH):
+        if parent_id is None or not missing:
+            return
+        with rt.db.session() as s:
+            row = s.get(AssetVersion, parent_id)
+            if row is None:
+                return
+            number, key, parent_id = row.number, row.manifest_key, row.parent_id
+        ancestor = VersionManifest.model_validate_json(rt.blobs.get(key))
+        had = {p.part_id for p in ancestor.parts} & set(missing)
+        if had:
+            raise Conflict(
+                f"part {sorted(had)[0]} is in version {number} but not in the head, version "
+                f"{head.version}: the head moved after it was read; edit the new head, or "
+                f"give base_version={number} with branch"
+            )

@@ -356,3 +356,19 @@ def test_parts_named_twice_count_once_and_a_part_both_removed_and_regenerated_is
     m2 = client.manifest(aid, 2)
     assert len(m2.parts) == len(m1.parts)  # one part made again, not three copies
     assert m2.edit is not None and m2.edit["regenerated"] == [p.part_id]
+
+
+def test_a_head_edit_naming_a_part_the_head_just_lost_is_a_conflict(client: Client) -> None:
+    """The backend read the head (version 1), another edit removed the part (version 2),
+    then the backend's edit of "head" names it: the head moved (409), not a bad request
+    (400); a part id no version had is still a bad request."""
+    st, _, _ = _half_chair(client)
+    aid = st.result.asset_id  # type: ignore[attr-defined]
+    part = client.manifest(aid, 1).parts[0].part_id
+    first = client.wait(client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=[part]))))
+    assert first.state is JobState.succeeded
+    late = EditRequest(asset_id=aid, guidance=PartOps(regenerate=[part]))
+    with pytest.raises(Conflict, match=f"part {part} is in version 1 but not in the head, vers"):
+        client.submit(late)
+    with pytest.raises(InvalidRequest, match="part 'no-such-part' is not in version 2"):
+        client.submit(EditRequest(asset_id=aid, guidance=PartOps(remove=["no-such-part"])))
