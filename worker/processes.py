@@ -22,18 +22,28 @@ from pathlib import Path
 PROC = Path("/proc")
 
 
-def _start_ticks(pid: int) -> str | None:
-    """The process's start time (``/proc/<pid>/stat`` field 22) or None when there is no
-    such process, or it has ended and only its exit status is left (a zombie), or /proc
-    does not show it to this user (``hidepid``: :func:`runner_alive` asks the kernel)."""
+def _stat(pid: int) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (which may hold spaces):
+    state first, start time at index 19; None when /proc has no such entry, or does not
+    show it to this user (``hidepid``: :func:`runner_alive` then asks the kernel)."""
     try:
         stat = (PROC / str(pid) / "stat").read_text()
     except (FileNotFoundError, ProcessLookupError, PermissionError):
         return None
-    fields = stat.rpartition(")")[2].split()  # after the command name, which may hold spaces
-    if not fields or fields[0] in ("Z", "X"):
-        return None
-    return fields[19]
+    fields = stat.rpartition(")")[2].split()
+    return fields or None
+
+
+def _ended(fields: list[str]) -> bool:
+    """Whether a stat says the process has ended and only its exit status is left."""
+    return fields[0] in ("Z", "X")
+
+
+def _start_ticks(pid: int) -> str | None:
+    """The process's start time (clock ticks since boot), None when it is not shown or
+    has ended."""
+    fields = _stat(pid)
+    return None if fields is None or _ended(fields) else fields[19]
 
 
 def _pid_namespace() -> str:
@@ -71,12 +81,10 @@ def runner_alive(runner: str) -> bool | None:
         return None
     pid = int(pid_text)
     if start:
-        ticks = _start_ticks(pid)
-        if ticks is not None:
-            return ticks == start  # another start time: the pid was reused
-        if _exists(pid):  # a process /proc hides from this user (hidepid), or a zombie
-            return None if not _zombie(pid) else False
-        return False
+        fields = _stat(pid)
+        if fields is not None:  # another start time: the pid was reused
+            return not _ended(fields) and fields[19] == start
+        return None if _exists(pid) else False  # a process /proc hides from this user
     return _exists(pid)
 
 
@@ -89,12 +97,3 @@ def _exists(pid: int) -> bool:
     except PermissionError:  # another user's process
         return True
     return True
-
-
-def _zombie(pid: int) -> bool:
-    """Whether ``pid`` has ended and only its exit status is left (readable /proc only)."""
-    try:
-        fields = (PROC / str(pid) / "stat").read_text().rpartition(")")[2].split()
-    except OSError:
-        return False
-    return bool(fields) and fields[0] in ("Z", "X")

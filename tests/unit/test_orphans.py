@@ -108,7 +108,7 @@ def test_a_process_proc_hides_is_not_called_dead(monkeypatch: pytest.MonkeyPatch
     host, pid, namespace, start = processes.this_runner().split(":")
     if not start:
         pytest.skip("no /proc here")
-    monkeypatch.setattr(processes, "_start_ticks", lambda pid: None)
+    monkeypatch.setattr(processes, "_stat", lambda pid: None)
     assert processes.runner_alive(f"{host}:{pid}:{namespace}:{start}") is None
     ended = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"],
