@@ -29,11 +29,12 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import and_, delete, or_, select
 from sqlalchemy.orm import Session
 
-from schemas.errors import ErrorCode, NotFound
+from schemas.errors import NotFound
 from schemas.jobs import JobState
+from storage import repo
 from storage.blobs import BlobStore
 from storage.models import AssetVersion, Blob, Job, Part
 
@@ -54,17 +55,6 @@ def keys_in(value: Any) -> Iterator[str]:
             stack.extend(item)
 
 
-def _may_run(job: Job) -> bool:
-    if job.status in (JobState.queued.value, JobState.running.value):
-        return True
-    error = job.error or {}
-    return (
-        job.status == JobState.failed.value
-        and job.started_at is None
-        and error.get("code") == ErrorCode.unavailable.value
-    )
-
-
 def live_keys(session: Session, read: Callable[[str], bytes]) -> set[str]:
     """The keys something refers to (see the module docstring); ``read(key)`` gives a
     manifest's bytes (NotFound and CorruptBlob propagate: the collection must stop).
@@ -73,25 +63,20 @@ def live_keys(session: Session, read: Callable[[str], bytes]) -> set[str]:
     between has its version read (each SELECT sees what is committed when it runs), where
     the other order would miss it in both."""
     live: set[str] = set()
-    unfinished = [
+    running = Job.status.in_([JobState.queued.value, JobState.running.value])
+    never_started = and_(Job.status == JobState.failed.value, Job.started_at.is_(None))
+    unfinished = [  # the failed ones only when a retry would run them (repo.revivable)
         j
-        for j in session.scalars(
-            select(Job).where(
-                Job.status.in_(
-                    [JobState.queued.value, JobState.running.value, JobState.failed.value]
-                )
-            )
-        ).all()
-        if _may_run(j)
+        for j in session.scalars(select(Job).where(or_(running, never_started))).all()
+        if j.status != JobState.failed.value or repo.revivable(j)
     ]
     for job in unfinished:
         live.update(keys_in([job.request, job.lift, job.edit, job.result]))
         if job.segmentation_key:
             live.add(job.segmentation_key)
-    ids = [j.id for j in unfinished]
-    for start in range(0, len(ids), 500):
+    for chunk in repo.chunked([j.id for j in unfinished]):
         rows = session.execute(
-            select(Part.points_key, Part.mesh_key).where(Part.job_id.in_(ids[start : start + 500]))
+            select(Part.points_key, Part.mesh_key).where(Part.job_id.in_(chunk))
         ).all()
         live.update(k for row in rows for k in row if k)
     for asset_id, number, mesh, manifest in session.execute(
@@ -175,10 +160,6 @@ def collect(
     if gone:
         versions = select(AssetVersion.mesh_key).union(select(AssetVersion.manifest_key))
         with session_scope() as s:  # a version committed meanwhile keeps its rows
-            for start in range(0, len(gone), 500):
-                s.execute(
-                    delete(Blob).where(
-                        Blob.key.in_(gone[start : start + 500]), Blob.key.not_in(versions)
-                    )
-                )
+            for chunk in repo.chunked(gone):
+                s.execute(delete(Blob).where(Blob.key.in_(chunk), Blob.key.not_in(versions)))
     return out

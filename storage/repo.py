@@ -6,10 +6,10 @@ Nothing here knows Celery or the pipeline: the worker's stage functions call the
 from __future__ import annotations
 
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Table, and_, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
@@ -20,6 +20,7 @@ from schemas.errors import Conflict, ErrorCode, ErrorInfo, InvalidRequest, NotFo
 from schemas.jobs import JobState
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
+T = TypeVar("T")
 FINISHED = tuple(s.value for s in JobState if s.finished)
 #: the jobs and parts tables, for statements that need no ORM (see _update_job)
 JOBS: Table = Job.__table__  # type: ignore[assignment]
@@ -33,6 +34,16 @@ def _expire_loaded(session: Session, cls: type) -> None:
     for obj in list(session.identity_map.values()):
         if isinstance(obj, cls):
             session.expire(obj)
+
+
+#: keys per ``IN (…)`` list, below every database's limit on bound parameters
+IN_CHUNK = 500
+
+
+def chunked(items: Sequence[T], size: int = IN_CHUNK) -> Iterator[Sequence[T]]:
+    """``items`` in consecutive slices of at most ``size`` (for ``IN (…)`` lists)."""
+    for start in range(0, len(items), size):
+        yield items[start : start + size]
 
 
 def write_lock(session: Session, table: Table, row_id: uuid.UUID) -> None:
@@ -85,18 +96,15 @@ def blob_ref(session: Session, key: str) -> BlobRef:
 
 
 def blob_refs(session: Session, keys: Sequence[str]) -> dict[str, BlobRef]:
-    """Refs for many keys in one query (per 500 keys); a key the database does not know is
-    NotFound."""
+    """Refs for many keys in one query (per :data:`IN_CHUNK` keys); a key the database does
+    not know is NotFound."""
     wanted = set(keys)
     if not wanted:
         return {}
-    ordered = sorted(wanted)
     found: dict[str, BlobRef] = {}
-    for start in range(0, len(ordered), 500):
+    for chunk in chunked(sorted(wanted)):
         rows = session.execute(
-            select(Blob.key, Blob.size, Blob.media_type).where(
-                Blob.key.in_(ordered[start : start + 500])
-            )
+            select(Blob.key, Blob.size, Blob.media_type).where(Blob.key.in_(chunk))
         ).all()
         found.update(
             {r.key: BlobRef(key=r.key, size=r.size, media_type=r.media_type) for r in rows}
@@ -567,6 +575,17 @@ def touch_job(session: Session, job_id: uuid.UUID, *, count_attempt: bool = Fals
     _update_job(session, job_id, updated_at=utcnow(), **extra)
 
 
+def revivable(job: Job) -> bool:
+    """Whether the job failed only because it could not be enqueued (code
+    ``unavailable``, never started): the same request and key submitted again run it."""
+    error = job.error or {}
+    return (
+        job.status == JobState.failed.value
+        and job.started_at is None
+        and error.get("code") == ErrorCode.unavailable.value
+    )
+
+
 def revive_undispatched(session: Session, job_id: uuid.UUID) -> bool:
     """Queue again a job that failed only because it could not be enqueued (the broker
     was down at submit: code ``unavailable``, never started). Whether it was revived; of
@@ -574,10 +593,7 @@ def revive_undispatched(session: Session, job_id: uuid.UUID) -> bool:
     counts is this one (and the reaper's grace for a job that never started runs from it).
     """
     job = get_job(session, job_id, lock=True)
-    error = job.error or {}
-    if job.status != JobState.failed.value or error.get("code") != ErrorCode.unavailable.value:
-        return False
-    if job.started_at is not None:
+    if not revivable(job):
         return False
     now = utcnow()
     return bool(
@@ -923,9 +939,7 @@ def find_job_by_key(session: Session, idempotency_key: str) -> Job | None:
 def job_for_key(session: Session, idempotency_key: str, request_hash: str) -> Job | None:
     """The job an idempotency key names, None when the key is new; a key used for a
     different request (another ``request_hash``) is refused (InvalidRequest)."""
-    existing = session.scalars(
-        select(Job).where(Job.idempotency_key == idempotency_key)
-    ).one_or_none()
+    existing = find_job_by_key(session, idempotency_key)
     if existing is not None and existing.request_hash != request_hash:
         raise InvalidRequest(
             f"idempotency key {idempotency_key!r} was used for a different request "

@@ -481,17 +481,13 @@ class Client:
                 )
                 return job.id, created
         with self.rt.db.session() as s:
+            # submit looked the key up first (_job_for_key): a job under it now is a
+            # concurrent submit's, which create_job returns
             asset_id = request.asset_id
-            existing = None
             new_asset = None
-            if request.idempotency_key is not None:
-                existing = repo.find_job_by_key(s, request.idempotency_key)
             if asset_id is None:
-                if existing is not None:
-                    asset_id = existing.asset_id
-                else:
-                    new_asset = repo.create_asset(s, request.asset_name)
-                    asset_id = new_asset.id
+                new_asset = repo.create_asset(s, request.asset_name)
+                asset_id = new_asset.id
             job, created = repo.create_job(
                 s,
                 request=request.model_dump(mode="json"),
@@ -503,7 +499,7 @@ class Client:
             )
             if not created and new_asset is not None:
                 # a concurrent submit with this key committed its job (and its asset) after
-                # the lookup above: the asset made here would be left with no job
+                # submit's lookup: the asset made here would be left with no job
                 s.delete(new_asset)
             return job.id, created
 

@@ -69,12 +69,9 @@ def test_a_retry_with_the_same_key_dispatches_the_job_that_could_not_be_enqueued
     assert client.status(other_id).state is JobState.failed
 
 
-def test_concurrent_submits_with_one_key_leave_no_asset_behind(
-    home: Path, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_concurrent_submits_with_one_key_leave_no_asset_behind(home: Path, chair_ply: Path) -> None:
     """A submit whose key lookup found nothing, but whose job insert found the winner's
     job, made an asset of its own: it is removed, not left with no job and no version."""
-    from storage import repo
     from storage.models import Asset
 
     client = Client(Settings.from_env())
@@ -83,8 +80,8 @@ def test_concurrent_submits_with_one_key_leave_no_asset_behind(
     )
     winner, created = client._insert_job(request)
     assert created
-    # the race: this submit looks the key up before the winner commits
-    monkeypatch.setattr(repo, "find_job_by_key", lambda s, key: None)
+    # the race: this submit looked the key up (submit's _job_for_key) before the winner
+    # committed, and inserts now
     assert client._insert_job(request) == (winner, False)
     with client.rt.db.session() as s:
         assert s.query(Asset).count() == 1
