@@ -382,6 +382,7 @@ def _read_ply(
     points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1)
     if face is not None:
         triangles = _triangulate(polygons, len(points))
+        _check_mesh_vertices(points, "ply")
         return _sample_mesh(_make_trimesh(points, triangles), sample_points, seed, "ply")
     normals = None
     if all(c in columns for c in ("nx", "ny", "nz")):
@@ -963,11 +964,11 @@ def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
 
 
 def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> PointCloud:
-    """Area-weighted, seeded surface sample: points (count,3), face normals (count,3)."""
+    """Area-weighted, seeded surface sample: points (count,3), face normals (count,3) of a
+    mesh whose vertices were checked (:func:`_check_mesh_vertices`)."""
     import trimesh
 
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    _check_mesh_vertices(vertices, fmt)
     area = float(mesh.area)
     if not area > 0.0:
         raise InvalidPrompt(f"degenerate {fmt} mesh: its surface area is zero")
