@@ -75,9 +75,30 @@ class JobStatus(BaseModel):
 
 
 class JobEvent(BaseModel):
-    """A progress event: what a UI shows while a job runs."""
+    """One change of a job, as :meth:`worker.client.Client.events` yields them: what a UI
+    shows while a job runs. The first event is the job as it stands; each later one a
+    change of state, stage or progress; the last one a finished state (with the error of
+    a failed job, the version of a succeeded one)."""
 
     job_id: uuid.UUID
-    stage: str
+    asset_id: uuid.UUID | None
+    state: JobState
+    stage: str | None = None
     progress: float = Field(ge=0.0, le=1.0)
-    at: datetime
+    at: datetime = Field(description="when the job's row last changed")
+    error: ErrorInfo | None = None
+    version: int | None = Field(default=None, ge=1, description="the version a job made")
+
+    @classmethod
+    def of(cls, status: JobStatus) -> JobEvent:
+        """The event that says where ``status`` stands."""
+        return cls(
+            job_id=status.job_id,
+            asset_id=status.asset_id,
+            state=status.state,
+            stage=None if status.state.finished else status.stage,
+            progress=status.progress,
+            at=status.updated_at,
+            error=status.error,
+            version=status.result.version if status.result else None,
+        )

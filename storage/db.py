@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import time
+import uuid
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -13,7 +15,13 @@ from typing import Any
 from sqlalchemy import Engine, create_engine, event, exc, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 
+log = logging.getLogger("meshrag.db")
+
 MIGRATIONS = Path(__file__).parent / "migrations"
+#: ``session.info`` key: the ids of the jobs whose rows this transaction changed
+CHANGED_JOBS = "meshrag.changed_jobs"
+#: called after a commit with the ids of the jobs it changed (see Database.on_commit)
+JobListener = Callable[[frozenset[uuid.UUID]], None]
 #: pg_advisory_lock key that serializes concurrent `upgrade head` from many workers.
 _MIGRATION_LOCK = 0x6D65736872616701
 #: A pooled connection idle longer than this is pinged before use (see ping_when_idle).
@@ -123,6 +131,12 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_drop_inherited_connections)
 
 
+def job_changed(session: Session, job_id: uuid.UUID) -> None:
+    """Note that this transaction changed job ``job_id``'s row: once it commits, the
+    database's listeners hear of it (:meth:`Database.on_commit`)."""
+    session.info.setdefault(CHANGED_JOBS, set()).add(job_id)
+
+
 class Database:
     """One engine and its session factory."""
 
@@ -131,6 +145,31 @@ class Database:
         self.engine = make_engine(url)
         _ENGINES.add(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._listeners: list[JobListener] = []
+        event.listen(self._sessions, "after_commit", self._committed)
+        event.listen(self._sessions, "after_rollback", self._rolled_back)
+
+    def on_commit(self, listener: JobListener) -> None:
+        """Call ``listener(job_ids)`` after each commit that changed jobs' rows (never for
+        a rollback: nothing it names is visible then). It runs in the committing thread,
+        outside the transaction; an exception it raises is logged, not raised (the commit
+        stands)."""
+        self._listeners.append(listener)
+
+    def _committed(self, session: Session) -> None:
+        changed = session.info.pop(CHANGED_JOBS, None)
+        if not changed:
+            return
+        ids = frozenset(changed)
+        for listener in self._listeners:
+            try:
+                listener(ids)
+            except Exception:
+                log.warning("a commit listener failed", exc_info=True)
+
+    @staticmethod
+    def _rolled_back(session: Session) -> None:
+        session.info.pop(CHANGED_JOBS, None)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, aliased
 from schemas.blobs import BlobRef
 from schemas.errors import Conflict, ErrorCode, ErrorInfo, InvalidRequest, NotFound
 from schemas.jobs import JobState
+from storage.db import job_changed
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
 T = TypeVar("T")
@@ -294,6 +295,7 @@ def create_job(
     )
     session.add(job)
     session.flush()
+    job_changed(session, job.id)
     return job, True
 
 
@@ -321,7 +323,10 @@ def _update_job(session: Session, job_id: uuid.UUID, *where: Any, **values: Any)
     loaded = session.identity_map.get(session.identity_key(Job, job_id))
     if loaded is not None:
         session.expire(loaded)
-    return int(res.rowcount)  # type: ignore[attr-defined]
+    rows = int(res.rowcount)  # type: ignore[attr-defined]
+    if rows:
+        job_changed(session, job_id)
+    return rows
 
 
 def start_stage(

@@ -12,7 +12,7 @@ import sys
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import sqlalchemy.exc
 from pydantic import ValidationError
@@ -107,41 +107,37 @@ def _generate_request(args: argparse.Namespace, client: Any) -> Any:
 
 def _follow(client: Any, job_id: uuid.UUID, show: bool) -> JobStatus:
     """Wait for the job, showing progress on stderr: a bar per stage on a terminal, one line
-    per stage otherwise (logs, CI)."""
-    import time
-
+    per stage otherwise (logs, CI). Driven by the job's events (``Client.events``)."""
     bars: dict[str, Any] = {}
     tty = show and sys.stderr.isatty()
     last_stage: str | None = None
-    while True:
-        st = client.status(job_id)
-        if show and st.stage in STAGES and st.stage != last_stage:
+    for ev in client.events(job_id, timeout=float("inf")):
+        if show and ev.stage in STAGES and ev.stage != last_stage:
             if last_stage in bars:
                 bars[last_stage].n = 100
                 bars[last_stage].close()
             if tty:
                 from tqdm import tqdm
 
-                bars[st.stage] = tqdm(
+                bars[ev.stage] = tqdm(
                     total=100,
-                    desc=f"{st.stage:>8}",
+                    desc=f"{ev.stage:>8}",
                     unit="%",
                     bar_format="{desc} |{bar}| {n:3.0f}%",
                     file=sys.stderr,
                 )
             else:
-                print(f"meshrag: {st.stage}", file=sys.stderr)
-            last_stage = st.stage
-        if tty and st.stage in bars:
-            bars[st.stage].n = round(100 * st.progress)
-            bars[st.stage].refresh()
-        if st.state.finished:
+                print(f"meshrag: {ev.stage}", file=sys.stderr)
+            last_stage = ev.stage
+        if tty and ev.stage in bars:
+            bars[ev.stage].n = round(100 * ev.progress)
+            bars[ev.stage].refresh()
+        if ev.state.finished:
             for bar in bars.values():
-                if st.state is JobState.succeeded:
+                if ev.state is JobState.succeeded:
                     bar.n = 100
                 bar.close()
-            return st
-        time.sleep(0.05)
+    return cast(JobStatus, client.status(job_id))
 
 
 def _summary(st: JobStatus, out: Path | None) -> dict[str, Any]:
@@ -457,15 +453,29 @@ def cmd_submit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _status_line(job_id: object, state: JobState, stage: str | None, progress: float) -> str:
+    line = f"{job_id} {state.value}"
+    if stage and not state.finished:
+        line += f" {stage} {100 * progress:.0f}%"
+    return line
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
-    st = client.wait(args.job, timeout=args.timeout) if args.wait else client.status(args.job)
+    if args.follow:  # one line per event, then the final status as without --follow
+        for ev in client.events(args.job, timeout=args.timeout):
+            if ev.state.finished:
+                break
+            if args.json:
+                print(ev.model_dump_json(), flush=True)
+            else:
+                print(_status_line(ev.job_id, ev.state, ev.stage, ev.progress), flush=True)
+    waited = args.wait or args.follow
+    st = client.wait(args.job, timeout=args.timeout) if waited else client.status(args.job)
     if args.json:
         print(st.model_dump_json())
     else:
-        line = f"{st.job_id} {st.state.value}"
-        if st.stage and not st.state.finished:
-            line += f" {st.stage} {100 * st.progress:.0f}%"
+        line = _status_line(st.job_id, st.state, st.stage, st.progress)
         if st.error:
             line += f": {st.error.message}"
         if st.result:
@@ -1019,7 +1029,13 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("status", help="a job's state, stage and progress")
     p.add_argument("job")
-    p.add_argument("--wait", action="store_true")
+    p.add_argument("--wait", action="store_true", help="until the job finishes")
+    p.add_argument(
+        "--follow",
+        action="store_true",
+        help="a line per change of state, stage or progress until the job finishes "
+        "(--json: one JobEvent per line, then the final JobStatus)",
+    )
     p.add_argument("--timeout", type=float, default=600.0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_status)

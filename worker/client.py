@@ -10,9 +10,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar, cast
@@ -28,7 +27,7 @@ from schemas.errors import (
     NotFound,
     Unavailable,
 )
-from schemas.jobs import JobResult, JobState, JobStatus
+from schemas.jobs import JobEvent, JobResult, JobState, JobStatus
 from schemas.prompts import (
     VIEW_LABELS,
     CameraSpec,
@@ -631,30 +630,47 @@ class Client:
                 finished_at=_utc(job.finished_at) if job.finished_at else None,
             )
 
-    def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.1) -> JobStatus:
-        """Poll the database until the job finishes; TimeoutError after ``timeout``.
+    def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.5) -> JobStatus:
+        """The job's status once it finishes; TimeoutError after ``timeout``.
 
-        A database that stops answering meanwhile (a restart, a failover) is polled on, at
-        most every 0.5 s, until ``timeout``: the job runs on, and its status is read when the
-        database is back. Unavailable if it is still away at the deadline.
+        Woken by the job's events (:mod:`worker.events`), and reading the database at least
+        every ``poll`` seconds. A database that stops answering meanwhile (a restart, a
+        failover) is asked again, at most every 0.5 s, until ``timeout``: the job runs on,
+        and its status is read when the database is back. Unavailable if it is still away
+        at the deadline.
         """
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                st = self.status(job_id)
-            except Unavailable as exc:
-                if time.monotonic() > deadline:
-                    raise Unavailable(
-                        f"could not read job {job_id}'s status for {timeout:g} s: {exc.message}",
-                        job_id=job_id,
-                    ) from exc
-                time.sleep(max(poll, 0.5))
-                continue
-            if st.state.finished:
-                return st
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"job {job_id} still {st.state} ({st.stage}) after {timeout}s")
-            time.sleep(poll)
+        *_, last = self._watch(job_id, timeout, poll)  # the last one is finished
+        return last
+
+    def events(
+        self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.5
+    ) -> Iterator[JobEvent]:
+        """The job's events: first where it stands, then one per change of state, stage or
+        progress as its workers commit them, the last one finished (with the error of a
+        failed job, the version of a succeeded one). For a UI: a progress bar per stage,
+        or server-sent events from a web backend.
+
+        Each change wakes the watcher (with a Redis broker, through its pub/sub channel
+        ``worker.events.CHANNEL``; embedded, in this process); the database is read at
+        least every ``poll`` seconds as well, so a lost wake-up only delays an event.
+        TimeoutError and Unavailable as :meth:`wait`; a malformed id or a bad ``poll``
+        raise at the call, not at the first event. Each iteration holds one Redis
+        connection while it runs."""
+        return (JobEvent.of(st) for st in self._watch(job_id, timeout, poll))
+
+    def _watch(self, job_id: uuid.UUID | str, timeout: float, poll: float) -> Iterator[JobStatus]:
+        """:func:`worker.events.watch` on this job (the arguments checked here, at once)."""
+        from worker.events import waker, watch
+
+        jid = parse_id(job_id, "job")
+        if not (poll > 0 and timeout >= 0):  # also refuses NaN
+            raise InvalidRequest(f"poll must be > 0 and timeout >= 0, got {poll} and {timeout}")
+
+        def statuses() -> Iterator[JobStatus]:
+            with waker(jid, self.settings.broker_url) as wake:
+                yield from watch(jid, lambda: self.status(jid), wake, timeout=timeout, poll=poll)
+
+        return statuses()
 
     @_answers
     def result(self, job_id: uuid.UUID | str) -> JobResult:

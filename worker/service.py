@@ -31,6 +31,7 @@ from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
+from worker import events
 from worker.config import Settings, unusable_blob_store
 from worker.pipeline.types import IntArray, PointCloud
 
@@ -66,6 +67,7 @@ class Runtime:
                 return cast(Database, self.__dict__["db"])
             db = Database(self.settings.database_url)
             db.migrate()
+            events.install(db, self.settings.broker_url)
             self.__dict__["db"] = db
             return db
 

@@ -327,6 +327,37 @@ def test_health_sees_the_broker_and_a_worker_per_queue(dclient: Client) -> None:
     assert "meshrag_broker_up 1" in text and 'meshrag_queue_depth{queue="gpu"}' in text
 
 
+def test_job_events_reach_a_watcher_in_another_process(dclient: Client, chair_ply: Path) -> None:
+    """The workers publish each commit's job on the broker: a watcher polling only every
+    30 s still sees every stage as it happens, and a backend's own subscriber to the
+    channel hears the job from the workers, not only from its own submit."""
+    import time
+
+    import redis
+
+    from worker.events import CHANNEL
+
+    raw = redis.Redis.from_url(str(dclient.settings.broker_url)).pubsub(
+        ignore_subscribe_messages=True
+    )
+    raw.subscribe(CHANNEL)
+    prompt = dclient.upload_prompt(chair_ply)
+    t0 = time.monotonic()
+    job = dclient.submit(GenerateRequest(prompt=prompt, seed=21))
+    seen = list(dclient.events(job, timeout=180, poll=30.0))
+    assert time.monotonic() - t0 < 25.0
+    assert seen[-1].state is JobState.succeeded, seen[-1].error
+    assert seen[-1].version == 1
+    stages = [e.stage for e in seen if e.stage is not None]
+    assert {"segment", "generate", "retrieve"} <= set(stages)
+    named, until = 0, time.monotonic() + 1.0  # None also stands for the subscribe reply
+    while time.monotonic() < until:
+        message = raw.get_message(timeout=0.2)
+        named += message is not None and message["data"] == str(job).encode()
+    raw.close()
+    assert named >= 5  # submit, then plan's, generate's and finalize's commits
+
+
 def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
     """Queued behind a long job on the one front worker, a job is canceled before it runs."""
     prompt = dclient.upload_prompt(chair_ply)

@@ -1,0 +1,213 @@
+"""Job events: commits name the jobs they changed; watchers wake on them and poll too."""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from datetime import UTC, datetime
+from pathlib import Path
+
+import pytest
+
+from schemas import GenerateRequest, JobEvent, JobState, JobStatus
+from schemas.errors import InvalidRequest
+from storage import repo
+from storage.db import Database
+from worker import cli, events
+from worker.client import Client
+from worker.config import Settings
+
+STAGE_ORDER = ["load", "lift", "segment", "generate", "retrieve", "assemble"]
+
+
+def _db(tmp_path: Path) -> Database:
+    db = Database(f"sqlite:///{tmp_path / 'events.db'}")
+    db.migrate()
+    return db
+
+
+def _new_job(s: object) -> uuid.UUID:
+    job, _ = repo.create_job(
+        s,  # type: ignore[arg-type]
+        request={},
+        request_hash="h",
+        asset_id=None,
+        idempotency_key=None,
+        priority=0,
+    )
+    return job.id
+
+
+def test_a_commit_names_the_jobs_it_changed_and_a_rollback_none(tmp_path: Path) -> None:
+    db = _db(tmp_path)
+    heard: list[frozenset[uuid.UUID]] = []
+    db.on_commit(heard.append)
+    with db.session() as s:
+        a = _new_job(s)
+        b = _new_job(s)
+    assert heard == [frozenset({a, b})]
+    with db.session() as s:
+        repo.start_stage(s, a, "load")
+    assert heard[-1] == frozenset({a})
+    with db.session() as s:  # changes no job: nothing to hear
+        repo.get_job(s, b)
+    assert len(heard) == 2
+    with pytest.raises(RuntimeError), db.session() as s:
+        repo.start_stage(s, b, "load")
+        raise RuntimeError("rolled back")
+    with db.session() as s:  # the rolled-back change is not carried into the next commit
+        repo.get_job(s, a)
+    assert len(heard) == 2
+    with db.session() as s:  # an UPDATE that matched no row changed nothing
+        repo.cancel_job(s, a)
+        repo.cancel_job(s, a)
+    assert heard[-1] == frozenset({a}) and len(heard) == 3
+    with db.session() as s:
+        assert repo.cancel_job(s, a) is False
+    assert len(heard) == 3
+
+
+def test_a_failing_listener_does_not_undo_the_commit(tmp_path: Path) -> None:
+    db = _db(tmp_path)
+
+    def broken(_: frozenset[uuid.UUID]) -> None:
+        raise OSError("listener down")
+
+    heard: list[frozenset[uuid.UUID]] = []
+    db.on_commit(broken)
+    db.on_commit(heard.append)
+    with db.session() as s:
+        job = _new_job(s)
+    assert heard == [frozenset({job})]  # the next listener still heard it
+    with db.session() as s:
+        assert repo.get_job(s, job).status == "queued"
+
+
+def _status(job: uuid.UUID, state: str, stage: str | None = None, p: float = 0.0) -> JobStatus:
+    now = datetime.now(UTC)
+    return JobStatus(
+        job_id=job,
+        asset_id=None,
+        state=JobState(state),
+        stage=stage,
+        progress=p,
+        created_at=now,
+        updated_at=now,
+    )
+
+
+def test_watch_yields_each_change_once_and_ends_finished() -> None:
+    job = uuid.uuid4()
+    reads = [
+        _status(job, "queued"),
+        _status(job, "queued"),  # no change: not yielded
+        _status(job, "running", "load"),
+        _status(job, "running", "generate", 0.0),
+        _status(job, "running", "generate", 0.5),
+        _status(job, "running", "generate", 0.5),
+        _status(job, "succeeded", None, 1.0),
+    ]
+    woken: list[float] = []
+    seen = list(events.watch(job, lambda: reads.pop(0), woken.append, timeout=60, poll=2.0))
+    assert [(s.state.value, s.stage, s.progress) for s in seen] == [
+        ("queued", None, 0.0),
+        ("running", "load", 0.0),
+        ("running", "generate", 0.0),
+        ("running", "generate", 0.5),
+        ("succeeded", None, 1.0),
+    ]
+    assert woken == [2.0] * 6  # between reads, never after the finished one
+    assert not reads
+
+
+def test_watch_times_out_naming_the_job() -> None:
+    job = uuid.uuid4()
+    with pytest.raises(TimeoutError, match=rf"job {job} still running \(segment\)"):
+        list(
+            events.watch(
+                job, lambda: _status(job, "running", "segment"), time.sleep, timeout=0.2, poll=0.05
+            )
+        )
+
+
+def test_job_event_says_where_a_status_stands() -> None:
+    job = uuid.uuid4()
+    running = JobEvent.of(_status(job, "running", "retrieve", 0.25))
+    assert (running.state, running.stage, running.progress) == (JobState.running, "retrieve", 0.25)
+    done = JobEvent.of(_status(job, "canceled", "generate", 0.5))
+    assert done.stage is None  # a finished job is in no stage
+    assert JobEvent.model_validate_json(done.model_dump_json()) == done
+
+
+def test_embedded_events_wake_on_each_commit(settings: Settings, chair_ply: Path) -> None:
+    """With a 30 s poll the job's events still come as its thread commits them: the
+    process's bell wakes the watcher."""
+    client = Client(settings)
+    prompt = client.upload_prompt(chair_ply)
+    t0 = time.monotonic()
+    job = client.submit(GenerateRequest(prompt=prompt))
+    seen = list(client.events(job, timeout=120, poll=30.0))
+    assert time.monotonic() - t0 < 25.0
+    assert seen[-1].state is JobState.succeeded
+    assert seen[-1].version == 1 and seen[-1].progress == 1.0
+    stages = [e.stage for e in seen if e.stage is not None]
+    assert {"segment", "generate", "retrieve"} <= set(stages)
+    order = [STAGE_ORDER.index(s) for s in dict.fromkeys(stages)]
+    assert order == sorted(order)  # stages come in job order
+    assert all(not e.state.finished for e in seen[:-1])
+    assert client.wait(job, poll=30.0).state is JobState.succeeded  # finished: at once
+
+
+def test_events_refuse_bad_arguments_at_the_call(settings: Settings) -> None:
+    client = Client(settings)
+    with pytest.raises(InvalidRequest, match="job"):
+        client.events("not-a-job")
+    with pytest.raises(InvalidRequest, match="poll must be > 0"):
+        client.events(uuid.uuid4(), poll=0)
+    with pytest.raises(InvalidRequest, match="poll must be > 0"):
+        client.events(uuid.uuid4(), poll=float("nan"))
+
+
+def test_status_follow_prints_a_line_per_event_then_the_status(
+    settings: Settings, chair_ply: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    client = Client(settings)
+    job = client.submit(GenerateRequest(prompt=client.upload_prompt(chair_ply)))
+    # the job runs on this process's thread; the CLI's own Client watches it
+    assert cli.main(["status", str(job), "--follow", "--json"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    *evs, final = lines
+    assert evs and all(JobEvent.model_validate(e).job_id == job for e in evs)
+    assert {e["state"] for e in evs} <= {"queued", "running"}
+    assert JobStatus.model_validate(final).state is JobState.succeeded
+    assert final["result"]["version"] == 1
+
+
+def test_a_publisher_whose_broker_is_away_never_raises_and_backs_off() -> None:
+    now = [100.0]
+    pub = events.Publisher("redis://127.0.0.1:1/0", clock=lambda: now[0])  # nothing listens
+    t0 = time.monotonic()
+    assert pub([uuid.uuid4()]) is False
+    assert time.monotonic() - t0 < 5 * events.REDIS_TIMEOUT_S
+    tried: list[int] = []
+    pub._client = lambda: tried.append(1) or (_ for _ in ()).throw(OSError("x"))  # type: ignore[method-assign]
+    now[0] += events.PUBLISH_BACKOFF_S / 2
+    assert pub([uuid.uuid4()]) is False and tried == []  # backing off: not even tried
+    now[0] += events.PUBLISH_BACKOFF_S
+    assert pub([uuid.uuid4()]) is False and tried == [1]
+
+
+def test_a_waker_whose_broker_is_away_sleeps_instead() -> None:
+    with events.waker(uuid.uuid4(), "redis://127.0.0.1:1/0") as wake:
+        t0 = time.monotonic()
+        wake(0.2)
+        assert 0.15 < time.monotonic() - t0 < 2.0
+
+
+def test_only_redis_brokers_publish() -> None:
+    assert events.publishes("redis://localhost:6379/0")
+    assert events.publishes("rediss://h:6380/1")
+    assert not events.publishes(None)
+    assert not events.publishes("memory://")
+    assert not events.publishes("amqp://guest@localhost//")
