@@ -64,11 +64,12 @@ class Asset(Base):
     __tablename__ = "assets"
 
     id: Mapped[uuid.UUID] = mapped_column(Uuid, primary_key=True, default=uuid.uuid4)
-    name: Mapped[str | None] = mapped_column(String(200))
+    name: Mapped[str | None] = mapped_column(String(200), index=True)
     head_version_id: Mapped[uuid.UUID | None] = mapped_column(
         Uuid, ForeignKey("asset_versions.id", use_alter=True, name="fk_assets_head_version")
     )
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: indexed: listings are newest first (``repo.list_assets``)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
@@ -118,7 +119,8 @@ class Job(Base):
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     #: embedded mode: the process (``host:pid``) whose thread runs the job; None on Celery
     runner: Mapped[str | None] = mapped_column(String(200))
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: indexed: listings are newest first (``repo.list_jobs``)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()
     finished_at: Mapped[datetime | None] = mapped_column()

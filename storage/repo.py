@@ -11,7 +11,18 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import Table, and_, bindparam, delete, func, insert, or_, select, update
+from sqlalchemy import (
+    Table,
+    and_,
+    bindparam,
+    delete,
+    func,
+    insert,
+    or_,
+    select,
+    true,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased
 
@@ -951,3 +962,69 @@ def job_for_key(session: Session, idempotency_key: str, request_hash: str) -> Jo
             f"(job {existing.id})"
         )
     return existing
+
+
+# -- listings -----------------------------------------------------------------------------
+
+#: the most rows one listing page returns
+MAX_PAGE = 1000
+
+
+def _page_after(
+    session: Session, model: type[Asset] | type[Job], before: uuid.UUID | None, what: str
+) -> Any:
+    """The keyset condition of a newest-first page that continues after row ``before``
+    (the last row of the previous page): rows created earlier, or at the same instant with
+    a smaller id. NotFound for an unknown ``before``."""
+    if before is None:
+        return true()
+    created = session.scalar(select(model.created_at).where(model.id == before))
+    if created is None:
+        raise NotFound(f"{what} {before} does not exist (the page continues after it)")
+    return or_(model.created_at < created, and_(model.created_at == created, model.id < before))
+
+
+def list_assets(
+    session: Session,
+    *,
+    name: str | None = None,
+    limit: int = 50,
+    before: uuid.UUID | None = None,
+) -> list[tuple[Asset, int | None]]:
+    """Assets newest first, with their head version's number (None: no version yet), up
+    to ``limit``; with ``name``, only the assets of that name; after asset ``before``."""
+    head = aliased(AssetVersion)
+    stmt = (
+        select(Asset, head.number)
+        .outerjoin(head, head.id == Asset.head_version_id)
+        .where(_page_after(session, Asset, before, "asset"))
+        .order_by(Asset.created_at.desc(), Asset.id.desc())
+        .limit(limit)
+    )
+    if name is not None:
+        stmt = stmt.where(Asset.name == name)
+    return [(a, n) for a, n in session.execute(stmt).all()]
+
+
+def list_jobs(
+    session: Session,
+    *,
+    asset_id: uuid.UUID | None = None,
+    states: Sequence[str] | None = None,
+    limit: int = 50,
+    before: uuid.UUID | None = None,
+) -> Sequence[Job]:
+    """Jobs newest first, up to ``limit``: of one asset (NotFound for an unknown one), in
+    ``states``, after job ``before``."""
+    stmt = (
+        select(Job)
+        .where(_page_after(session, Job, before, "job"))
+        .order_by(Job.created_at.desc(), Job.id.desc())
+        .limit(limit)
+    )
+    if asset_id is not None:
+        get_asset(session, asset_id)
+        stmt = stmt.where(Job.asset_id == asset_id)
+    if states:
+        stmt = stmt.where(Job.status.in_(list(states)))
+    return session.scalars(stmt).all()

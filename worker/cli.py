@@ -499,25 +499,66 @@ def _version_summary(r: Any) -> dict[str, Any]:
     }
 
 
+def _listing(rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str]) -> int:
+    """Print rows (pydantic models) as one JSON array, or as a header and a line each."""
+    if as_json:
+        print(json.dumps([r.model_dump(mode="json") for r in rows]))
+    else:
+        print(header)
+        for r in rows:
+            print(line(r))
+    return 0
+
+
+def _when(t: Any) -> str:
+    return f"{t.isoformat(timespec='seconds'):<25}"
+
+
 def cmd_history(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
-    rows = client.history(args.asset)
-    if args.json:
-        print(json.dumps([r.model_dump(mode="json") for r in rows]))
-        return 0
-    print(
+
+    def line(r: Any) -> str:
+        parent = "-" if r.parent is None else str(r.parent)
+        job = str(r.job_id) if r.job_id else "-"
+        return (
+            f"{r.number:>7} {parent:>6}  {job:<36}  {_when(r.created_at)} {r.parts:>5} "
+            f"{r.faces:>7}" + (f"  {r.message}" if r.message else "")
+        )
+
+    header = (
         f"{'version':>7} {'parent':>6}  {'job':<36}  {'created':<25} {'parts':>5} "
         f"{'faces':>7}  message"
     )
-    for r in rows:
-        parent = "-" if r.parent is None else str(r.parent)
-        job = str(r.job_id) if r.job_id else "-"
-        print(
-            f"{r.number:>7} {parent:>6}  {job:<36}  "
-            f"{r.created_at.isoformat(timespec='seconds'):<25} {r.parts:>5} {r.faces:>7}"
-            + (f"  {r.message}" if r.message else "")
+    return _listing(client.history(args.asset), args.json, header, line)
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    rows = client.jobs(asset_id=args.asset, states=args.state, limit=args.limit, before=args.before)
+
+    def line(r: Any) -> str:
+        stage = "" if r.state.finished or not r.stage else f"{r.stage} {100 * r.progress:.0f}%"
+        asset = str(r.asset_id) if r.asset_id else "-"
+        return (
+            f"{r.job_id!s:<36}  {r.state.value:<9} {stage:<14} {asset:<36}  "
+            f"{_when(r.created_at)}" + (f" {r.error.message}" if r.error else "")
         )
-    return 0
+
+    header = f"{'job':<36}  {'state':<9} {'stage':<14} {'asset':<36}  {'created':<25} error"
+    return _listing(rows, args.json, header, line)
+
+
+def cmd_assets(args: argparse.Namespace) -> int:
+    client = _client(Settings.from_env())
+    rows = client.assets(name=args.name, limit=args.limit, before=args.before)
+
+    def line(r: Any) -> str:
+        head = "-" if r.head is None else str(r.head)
+        return f"{r.asset_id!s:<36}  {head:>4}  {_when(r.created_at)}" + (
+            f" {r.name}" if r.name is not None else ""
+        )
+
+    return _listing(rows, args.json, f"{'asset':<36}  {'head':>4}  {'created':<25} name", line)
 
 
 def _print_version(r: Any, as_json: bool, verb: str) -> None:
@@ -923,6 +964,15 @@ def _writable(text: str) -> str:
     return str(path)
 
 
+def _page_options(p: argparse.ArgumentParser, what: str) -> None:
+    """A listing's --limit, --before and --json."""
+    p.add_argument("--limit", type=int, default=50, help="at most this many (1-1000)")
+    p.add_argument(
+        "--before", metavar=what.upper(), help=f"the page after this {what} (the last shown)"
+    )
+    p.add_argument("--json", action="store_true")
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="meshrag", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -1044,6 +1094,22 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("asset")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_history)
+
+    p = sub.add_parser("jobs", help="jobs newest first (of an asset, in some states)")
+    p.add_argument("--asset", help="only this asset's jobs")
+    p.add_argument(
+        "--state",
+        action="append",
+        choices=[s.value for s in JobState],
+        help="only jobs in this state (repeat for several)",
+    )
+    _page_options(p, "job")
+    p.set_defaults(func=cmd_jobs)
+
+    p = sub.add_parser("assets", help="assets newest first, with their head version")
+    p.add_argument("--name", help="only the assets of this name")
+    _page_options(p, "asset")
+    p.set_defaults(func=cmd_assets)
 
     p = sub.add_parser("import", help="make a mesh file version 1 of a new asset")
     p.add_argument("mesh", help="GLB/glTF (one part per mesh node), OBJ, PLY, STL or OFF")

@@ -613,22 +613,49 @@ class Client:
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
         jid = parse_id(job_id, "job")
         with self.rt.db.session() as s:
-            job = repo.get_job(s, jid)
-            return JobStatus(
-                job_id=job.id,
-                asset_id=job.asset_id,
-                state=JobState(job.status),
-                stage=job.stage,
-                progress=min(max(job.progress or 0.0, 0.0), 1.0),
-                attempts=job.attempts,
-                error=ErrorInfo.model_validate(job.error) if job.error else None,
-                result=JobResult.model_validate(job.result) if job.result else None,
-                stage_seconds=job.stage_seconds or {},
-                task_seconds=job.task_seconds or {},
-                created_at=_utc(job.created_at),
-                updated_at=_utc(job.updated_at),
-                finished_at=_utc(job.finished_at) if job.finished_at else None,
+            return _job_status(repo.get_job(s, jid))
+
+    @_answers
+    def jobs(
+        self,
+        *,
+        asset_id: uuid.UUID | str | None = None,
+        states: list[JobState | str] | None = None,
+        limit: int = 50,
+        before: uuid.UUID | str | None = None,
+    ) -> list[JobStatus]:
+        """Jobs newest first, up to ``limit`` (1–1000): of one asset (an asset page's edits
+        in flight, and the failed ones with their messages), in some ``states``. The next
+        page: ``before`` = the last job of this one."""
+        wanted = _states(states)
+        aid = parse_id(asset_id, "asset") if asset_id is not None else None
+        after = parse_id(before, "job") if before is not None else None
+        with self.rt.db.session() as s:
+            rows = repo.list_jobs(
+                s, asset_id=aid, states=wanted, limit=_page_size(limit), before=after
             )
+            return [_job_status(job) for job in rows]
+
+    @_answers
+    def assets(
+        self,
+        *,
+        name: str | None = None,
+        limit: int = 50,
+        before: uuid.UUID | str | None = None,
+    ) -> list[AssetInfo]:
+        """Assets newest first, up to ``limit`` (1–1000), each with its head version's
+        number; with ``name``, those of that name (names need not be unique). The next
+        page: ``before`` = the last asset of this one."""
+        from schemas.fields import AssetName
+        from worker.history import checked_field
+
+        if name is not None:
+            name = checked_field(AssetName, name, "the asset name")
+        after = parse_id(before, "asset") if before is not None else None
+        with self.rt.db.session() as s:
+            rows = repo.list_assets(s, name=name, limit=_page_size(limit), before=after)
+            return [_asset_info(a, head) for a, head in rows]
 
     def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.5) -> JobStatus:
         """The job's status once it finishes; TimeoutError after ``timeout``.
@@ -688,12 +715,7 @@ class Client:
         with self.rt.db.session() as s:
             a: Asset = repo.get_asset(s, aid)
             head = s.get(AssetVersion, a.head_version_id) if a.head_version_id else None
-            return AssetInfo(
-                asset_id=a.id,
-                name=a.name,
-                head=head.number if head else None,
-                created_at=_utc(a.created_at),
-            )
+            return _asset_info(a, head.number if head else None)
 
     @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
@@ -771,6 +793,55 @@ EXPORT_FORMATS = ("glb", "obj", "ply")
 
 #: what running a job in this process needs beyond the light install (the `worker` extra)
 EMBEDDED_NEEDS = ("open3d", "scipy")
+
+
+def _job_status(job: Any) -> JobStatus:
+    """A Job row as the wire says it."""
+    return JobStatus(
+        job_id=job.id,
+        asset_id=job.asset_id,
+        state=JobState(job.status),
+        stage=job.stage,
+        progress=min(max(job.progress or 0.0, 0.0), 1.0),
+        attempts=job.attempts,
+        error=ErrorInfo.model_validate(job.error) if job.error else None,
+        result=JobResult.model_validate(job.result) if job.result else None,
+        stage_seconds=job.stage_seconds or {},
+        task_seconds=job.task_seconds or {},
+        created_at=_utc(job.created_at),
+        updated_at=_utc(job.updated_at),
+        finished_at=_utc(job.finished_at) if job.finished_at else None,
+    )
+
+
+def _asset_info(asset: Asset, head: int | None) -> AssetInfo:
+    return AssetInfo(
+        asset_id=asset.id, name=asset.name, head=head, created_at=_utc(asset.created_at)
+    )
+
+
+def _page_size(limit: int) -> int:
+    if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= repo.MAX_PAGE:
+        raise InvalidRequest(
+            f"limit must be a whole number from 1 to {repo.MAX_PAGE}, got {limit!r}"
+        )
+    return limit
+
+
+def _states(states: list[JobState | str] | None) -> list[str] | None:
+    """Job state names, checked (InvalidRequest naming the unknown one and the known)."""
+    if states is None:
+        return None
+    if isinstance(states, str):  # one state given bare: a str is a list of letters
+        states = [states]
+    out = []
+    for state in states:
+        try:
+            out.append(JobState(state).value)
+        except ValueError:
+            known = ", ".join(s.value for s in JobState)
+            raise InvalidRequest(f"unknown job state {state!r} (known: {known})") from None
+    return out
 
 
 def _check_embedded_install() -> None:

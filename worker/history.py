@@ -29,7 +29,7 @@ from worker.service import Runtime
 MOVED_TOLERANCE = 1e-9
 
 
-def _checked(kind: Any, value: str, what: str) -> str:
+def checked_field(kind: Any, value: str, what: str) -> str:
     """``value`` checked as the request models check their ``kind`` field (an asset name,
     a version message): InvalidRequest naming ``what`` otherwise."""
     from pydantic import TypeAdapter, ValidationError
@@ -114,9 +114,9 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
     limit = rt.settings.max_prompt_bytes
     if len(data) > limit:
         raise InvalidPrompt(f"{filename} is {len(data)} bytes; the limit is {limit}")
-    filename = _checked(Text, filename, "the file name")  # it names the asset and version
+    filename = checked_field(Text, filename, "the file name")  # it names the asset and version
     if name is not None:
-        name = _checked(AssetName, name, "the asset name")
+        name = checked_field(AssetName, name, "the asset name")
     try:
         fmt = import_format(filename)
         if not data:
@@ -265,7 +265,7 @@ def revert(
     is ``"revert to N"`` unless given.
     """
     if message is not None:
-        message = _checked(Message, message, "the message")
+        message = checked_field(Message, message, "the message")
     with rt.db.session() as s:
         target = repo.get_version(s, asset_id, number)
         glb = repo.blob_ref(s, target.mesh_key)

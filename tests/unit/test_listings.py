@@ -1,0 +1,155 @@
+"""Listings for a web backend's pages: assets and jobs newest first, paged by keyset."""
+
+from __future__ import annotations
+
+import json
+import uuid
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import pytest
+from sqlalchemy import update
+
+from schemas import GenerateRequest, JobState, PointCloudPrompt
+from schemas.errors import InvalidRequest, NotFound
+from storage import repo
+from storage.models import Asset, Job
+from worker import cli
+from worker.client import Client
+from worker.config import Settings
+
+
+@pytest.fixture
+def client(settings: Settings) -> Client:
+    return Client(settings)
+
+
+def _rows(client: Client, n_assets: int, jobs_each: int) -> list[uuid.UUID]:
+    """Assets (named a0, a1, …, every third "chair") with queued jobs; several rows share
+    one creation instant, as rows written in one millisecond do. Returns the assets' ids."""
+    same = datetime(2026, 1, 1, tzinfo=UTC)
+    ids = []
+    with client.rt.db.session() as s:
+        for i in range(n_assets):
+            asset = repo.create_asset(s, "chair" if i % 3 == 0 else f"a{i}")
+            for _ in range(jobs_each):
+                repo.create_job(
+                    s,
+                    request={},
+                    request_hash="h",
+                    asset_id=asset.id,
+                    idempotency_key=None,
+                    priority=5,
+                )
+            ids.append(asset.id)
+        # half the rows at one instant, the rest a second apart
+        for k, aid in enumerate(ids):
+            t = same if k % 2 else same + timedelta(seconds=k)
+            s.execute(update(Asset).where(Asset.id == aid).values(created_at=t))
+            s.execute(update(Job).where(Job.asset_id == aid).values(created_at=t))
+    return ids
+
+
+def _pages(fetch, limit: int) -> list[list[uuid.UUID]]:  # type: ignore[no-untyped-def]
+    pages, before = [], None
+    while True:
+        page = fetch(limit=limit, before=before)
+        if not page:
+            return pages
+        pages.append(page)
+        before = page[-1]
+
+
+def test_assets_page_newest_first_without_gaps_or_repeats(client: Client) -> None:
+    ids = _rows(client, 23, 0)
+    newest = client.assets(limit=1000)
+    assert sorted(a.asset_id for a in newest) == sorted(ids)
+    keys = [(a.created_at, str(a.asset_id)) for a in newest]
+    assert keys == sorted(keys, reverse=True)  # newest first; ties by id
+
+    pages = _pages(lambda **kw: [a.asset_id for a in client.assets(**kw)], limit=5)
+    assert [len(p) for p in pages] == [5, 5, 5, 5, 3]
+    assert [a for p in pages for a in p] == [a.asset_id for a in newest]
+
+    chairs = client.assets(name="chair")
+    assert {a.asset_id for a in chairs} == {ids[i] for i in range(0, 23, 3)}
+    assert all(a.name == "chair" and a.head is None for a in chairs)
+    assert client.assets(name="nothing so named") == []
+
+
+def test_jobs_of_an_asset_and_in_states(client: Client) -> None:
+    ids = _rows(client, 4, 3)
+    jobs = client.jobs(asset_id=ids[1])
+    assert len(jobs) == 3 and {j.asset_id for j in jobs} == {ids[1]}
+    everything = client.jobs(limit=1000)
+    assert len(everything) == 12
+    pages = _pages(lambda **kw: [j.job_id for j in client.jobs(**kw)], limit=5)
+    assert [j for p in pages for j in p] == [j.job_id for j in everything]
+
+    with client.rt.db.session() as s:
+        repo.cancel_job(s, jobs[0].job_id)
+    assert [j.job_id for j in client.jobs(states=["canceled"])] == [jobs[0].job_id]
+    assert len(client.jobs(states=[JobState.queued, "canceled"])) == 12
+    assert len(client.jobs(states="queued")) == 11  # one state, bare
+    assert client.jobs(asset_id=ids[1], states=["running"]) == []
+
+
+def test_an_asset_page_shows_its_versions_head_and_failed_jobs(
+    client: Client, chair_ply: Path
+) -> None:
+    prompt = client.upload_prompt(chair_ply)
+    ok = client.wait(client.submit(GenerateRequest(prompt=prompt, asset_name="chair")), 120)
+    assert ok.result is not None
+    aid = ok.result.asset_id
+    bad = PointCloudPrompt(blob=client.rt.blobs.put(b"ply\nformat nonsense\n"), format="ply")
+    failed = client.wait(
+        client.submit(GenerateRequest(prompt=bad, asset_id=aid), validate=False), 60
+    )
+    assert failed.state is JobState.failed
+    [asset] = client.assets(name="chair")
+    assert (asset.asset_id, asset.head) == (aid, 1)
+    listed = client.jobs(asset_id=aid)
+    assert [j.job_id for j in listed] == [failed.job_id, ok.job_id]
+    assert listed[0].error is not None and listed[0].error.message == failed.error.message  # type: ignore[union-attr]
+    assert listed[1].result == ok.result
+
+
+def test_listings_refuse_bad_arguments(client: Client) -> None:
+    _rows(client, 1, 1)
+    for limit in (0, 1001, 2.5, True):
+        with pytest.raises(InvalidRequest, match="limit must be a whole number from 1 to 1000"):
+            client.jobs(limit=limit)  # type: ignore[arg-type]
+    with pytest.raises(InvalidRequest, match=r"unknown job state 'done'.*succeeded"):
+        client.jobs(states=["done"])
+    with pytest.raises(NotFound, match=r"asset .* does not exist"):
+        client.jobs(asset_id=uuid.uuid4())
+    with pytest.raises(NotFound, match=r"job .* does not exist \(the page continues after it\)"):
+        client.jobs(before=uuid.uuid4())
+    with pytest.raises(NotFound, match=r"asset .* does not exist"):
+        client.assets(before=uuid.uuid4())
+    with pytest.raises(InvalidRequest, match="asset id 'x'"):
+        client.assets(before="x")
+    with pytest.raises(InvalidRequest, match="NUL"):
+        client.assets(name="a\x00b")
+    with pytest.raises(InvalidRequest, match="200"):
+        client.assets(name="n" * 201)
+
+
+def test_cli_jobs_and_assets(
+    client: Client, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ids = _rows(client, 3, 2)
+    assert cli.main(["assets", "--json", "--limit", "2"]) == 0
+    page = json.loads(capsys.readouterr().out)
+    assert len(page) == 2
+    assert cli.main(["assets", "--json", "--before", page[-1]["asset_id"]]) == 0
+    rest = json.loads(capsys.readouterr().out)
+    assert {a["asset_id"] for a in page + rest} == {str(a) for a in ids}
+    assert cli.main(["jobs", "--asset", str(ids[0]), "--state", "queued", "--json"]) == 0
+    jobs = json.loads(capsys.readouterr().out)
+    assert len(jobs) == 2 and {j["asset_id"] for j in jobs} == {str(ids[0])}
+    assert cli.main(["jobs"]) == 0
+    text = capsys.readouterr().out.splitlines()
+    assert text[0].split()[:3] == ["job", "state", "stage"] and len(text) == 1 + 6
+    assert cli.main(["jobs", "--limit", "0"]) == 2
+    assert "limit must be a whole number" in capsys.readouterr().err
