@@ -681,8 +681,8 @@ class Client:
         ``worker.events.CHANNEL``; embedded, in this process); the database is read at
         least every ``poll`` seconds as well, so a lost wake-up only delays an event.
         TimeoutError and Unavailable as :meth:`wait`; a malformed id or a bad ``poll``
-        raise at the call, not at the first event. Each iteration holds one Redis
-        connection while it runs."""
+        raise at the call, not at the first event. The watchers of a process share one
+        Redis subscription (:class:`worker.events.Listener`)."""
         return (JobEvent.of(st) for st in self._watch(job_id, timeout, poll))
 
     def _watch(self, job_id: uuid.UUID | str, timeout: float, poll: float) -> Iterator[JobStatus]:
@@ -694,6 +694,13 @@ class Client:
             raise InvalidRequest(f"poll must be > 0 and timeout >= 0, got {poll} and {timeout}")
 
         def statuses() -> Iterator[JobStatus]:
+            try:  # a finished job needs no watching (and no Redis)
+                first = self.status(jid)
+            except Unavailable:
+                first = None  # watch asks again until the deadline
+            if first is not None and first.state.finished:
+                yield first
+                return
             with waker(jid, self.settings.broker_url) as wake:
                 yield from watch(jid, lambda: self.status(jid), wake, timeout=timeout, poll=poll)
 

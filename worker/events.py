@@ -6,8 +6,11 @@ message. Events only say "look again". Every commit that changes a job's row
 
 * the :data:`BELL` of this process: an embedded job runs on a thread of the process that
   submitted it, so its watchers there wake at once;
-* with a Redis broker, a ``PUBLISH`` of the job's id on the channel :data:`CHANNEL`, so a
-  watcher in another process (a web backend, the CLI) wakes as soon as a worker commits.
+* with a Redis broker, a ``PUBLISH`` of the job's id on the channel :data:`CHANNEL`, sent
+  by a thread of the committing process (a commit never waits on Redis), so watchers in
+  other processes (a web backend, the CLI) wake as soon as a worker commits. Each process
+  with watchers holds one subscription (:class:`Listener`, a thread), which rings the
+  process's bell: one Redis connection per process however many watchers it has.
 
 :func:`watch` reads the status when woken, and every ``poll`` seconds whatever happens: a
 message lost (Redis restarting, a broker that is not Redis, embedded jobs of another
@@ -21,9 +24,11 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import threading
 import time
 import uuid
+import weakref
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -35,11 +40,12 @@ log = logging.getLogger("meshrag.events")
 
 #: the Redis channel on which every changed job's id is published
 CHANNEL = "meshrag:jobs"
-#: after a failed publish, seconds during which this process does not try again (a Redis
-#: restart must not add a connect timeout to each of a task's commits)
-PUBLISH_BACKOFF_S = 5.0
-#: a publish or subscribe that cannot connect gives up after this many seconds
+#: after a failed publish or subscribe, seconds before this process tries again
+BACKOFF_S = 1.0
+#: a Redis connect, command or reply that takes longer fails
 REDIS_TIMEOUT_S = 1.0
+#: a subscription idle this long is pinged (a half-open connection is found and replaced)
+HEALTH_CHECK_S = 10.0
 
 
 class Bell:
@@ -60,6 +66,13 @@ class Bell:
                 for woken in self._watchers.get(job_id, ()):
                     woken.set()
 
+    def ring_all(self) -> None:
+        """Wake every watcher (messages may have been missed: look again)."""
+        with self._lock:
+            for watchers in self._watchers.values():
+                for woken in watchers:
+                    woken.set()
+
     @contextmanager
     def listen(self, job_id: uuid.UUID) -> Iterator[threading.Event]:
         """An Event set whenever ``job_id`` changes while the block runs."""
@@ -78,130 +91,262 @@ class Bell:
 
 
 BELL = Bell()
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=BELL.reset)
+#: every publisher and listener of this process (their locks are renewed after a fork)
+_DAEMONS: weakref.WeakSet[_Daemon] = weakref.WeakSet()
 
 
-def publishes(broker_url: str | None) -> bool:
-    """Whether events go through this broker: Redis (``redis://``, ``rediss://``)."""
-    return bool(broker_url) and str(broker_url).split("://", 1)[0] in ("redis", "rediss")
+def redis_url(broker_url: str | None) -> str | None:
+    """The URL redis-py opens for this broker, or None when events do not go through it
+    (no broker, or not Redis: memory, AMQP, Sentinel). Celery's ``redis+socket:///path``
+    is redis-py's ``unix:///path``."""
+    if not broker_url:
+        return None
+    scheme, sep, rest = str(broker_url).partition("://")
+    if not sep:
+        return None
+    if scheme in ("redis", "rediss"):
+        return str(broker_url)
+    if scheme == "redis+socket":
+        return f"unix://{rest}"
+    return None
 
 
-class Publisher:
-    """Publishes changed jobs' ids on :data:`CHANNEL`. Never raises: a failed publish
-    (logged once a minute at most) only makes watchers wait for their next poll."""
+def _redis(url: str, role: str) -> Any:
+    """A client whose connections are named ``meshrag-events-<role>:<pid>`` (CLIENT LIST)."""
+    import redis
+
+    return redis.Redis.from_url(
+        url,
+        socket_timeout=REDIS_TIMEOUT_S,
+        socket_connect_timeout=REDIS_TIMEOUT_S,
+        health_check_interval=HEALTH_CHECK_S,
+        client_name=f"meshrag-events-{role}:{os.getpid()}",
+    )
+
+
+class _Warnings:
+    """A warning at most once a minute (a Redis that is away would log at every try)."""
+
+    def __init__(self) -> None:
+        self._at: float | None = None
+
+    def __call__(self, what: str, exc: BaseException) -> None:
+        now = time.monotonic()
+        if self._at is None or now - self._at >= 60.0:
+            self._at = now
+            log.warning(
+                "%s (%s: %s); watchers poll the database until Redis answers",
+                what,
+                type(exc).__name__,
+                exc,
+            )
+
+
+class _Daemon:
+    """A thread of this process, started on first use and again in a forked child."""
+
+    name = "meshrag-events"
+
+    def __init__(self) -> None:
+        self._pid: int | None = None
+        self._start_lock = threading.Lock()
+        _DAEMONS.add(self)
+
+    def _started(self) -> bool:
+        """Start the thread unless it runs in this process; whether it was started now."""
+        with self._start_lock:
+            if self._pid == os.getpid():
+                return False
+            self._forked()
+            threading.Thread(target=self._run, name=self.name, daemon=True).start()
+            self._pid = os.getpid()
+            return True
+
+    def _forked(self) -> None:
+        """Fresh state for a new thread (the parent's, in a forked child, is stale)."""
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class Publisher(_Daemon):
+    """Publishes changed jobs' ids on :data:`CHANNEL` from a thread: the committing thread
+    only queues them. Never raises; while Redis is away (a failed publish), ids are
+    dropped for :data:`BACKOFF_S` and watchers wait for their next poll."""
+
+    name = "meshrag-events-publish"
 
     def __init__(self, url: str, clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
         self.url = url
         self.clock = clock
-        self._redis: Any = None
+        self._client: Any = None
         self._skip_until = 0.0
-        self._warned_at: float | None = None
+        self._warn = _Warnings()
+        self._forked()
 
-    def _client(self) -> Any:
-        if self._redis is None:
-            import redis
+    def _forked(self) -> None:
+        self._queue: queue.SimpleQueue[frozenset[uuid.UUID]] = queue.SimpleQueue()
+        self._client = None
 
-            self._redis = redis.Redis.from_url(
-                self.url, socket_timeout=REDIS_TIMEOUT_S, socket_connect_timeout=REDIS_TIMEOUT_S
-            )
-        return self._redis
+    def __call__(self, job_ids: Iterable[uuid.UUID]) -> None:
+        self._started()
+        self._queue.put(frozenset(job_ids))
 
-    def __call__(self, job_ids: Iterable[uuid.UUID]) -> bool:
-        """Publish each id; whether it was published."""
+    def send(self, job_ids: Iterable[uuid.UUID]) -> bool:
+        """Publish each id now; whether they were published."""
         now = self.clock()
         if now < self._skip_until:
             return False
         try:
-            pipe = self._client().pipeline(transaction=False)
+            if self._client is None:
+                self._client = _redis(self.url, "publish")
+            pipe = self._client.pipeline(transaction=False)
             for job_id in job_ids:
                 pipe.publish(CHANNEL, str(job_id))
             pipe.execute()
             return True
         except Exception as exc:
-            self._skip_until = now + PUBLISH_BACKOFF_S
-            if self._warned_at is None or now - self._warned_at >= 60.0:
-                self._warned_at = now
-                log.warning(
-                    "could not publish job events (%s: %s); watchers poll the database "
-                    "until the broker answers",
-                    type(exc).__name__,
-                    exc,
-                )
+            self._skip_until = now + BACKOFF_S
+            self._warn("could not publish job events", exc)
             return False
+
+    def _run(self) -> None:
+        while True:
+            ids = set(self._queue.get())
+            while True:  # what queued up meanwhile goes in the same round trip
+                try:
+                    ids |= self._queue.get_nowait()
+                except queue.Empty:
+                    break
+            self.send(ids)
+
+
+class Listener(_Daemon):
+    """This process's one subscription to :data:`CHANNEL`: a thread that rings
+    :data:`BELL` for each job a message names. A lost connection is subscribed again at
+    once, then every :data:`BACKOFF_S` while that fails; every watcher is woken then."""
+
+    name = "meshrag-events-listen"
+
+    def __init__(self, url: str) -> None:
+        super().__init__()
+        self.url = url
+        self._warn = _Warnings()
+        self._forked()
+
+    def _forked(self) -> None:
+        self._subscribed = threading.Event()
+        self._tried = threading.Event()  # set once the first subscribe succeeded or failed
+
+    def ready(self) -> bool:
+        """Start listening if this process does not yet; whether it is subscribed now. The
+        first call waits for the first subscribe (at most about REDIS_TIMEOUT_S), so that a
+        watcher reads the job's status only once changes to it would be heard."""
+        self._started()
+        self._tried.wait(3 * REDIS_TIMEOUT_S)
+        return self._subscribed.is_set()
+
+    def _run(self) -> None:
+        failures = 0  # in a row: a lost connection is retried at once, then every BACKOFF_S
+        while True:
+            pubsub = None
+            try:
+                pubsub = _redis(self.url, "listen").pubsub()
+                pubsub.subscribe(CHANNEL)
+                while True:  # the subscribe's own reply: from here on, nothing is missed
+                    reply = pubsub.get_message(timeout=REDIS_TIMEOUT_S)
+                    if reply is None:
+                        raise TimeoutError("Redis did not confirm the subscription")
+                    if reply["type"] == "subscribe":
+                        break
+                self._subscribed.set()
+                self._tried.set()
+                failures = 0
+                BELL.ring_all()  # changes while unsubscribed were not heard: look again
+                while True:
+                    message = pubsub.get_message(timeout=HEALTH_CHECK_S)
+                    if message is not None and message["type"] == "message":
+                        BELL.ring(_job_ids([message["data"]]))
+            except Exception as exc:
+                self._subscribed.clear()
+                self._tried.set()
+                failures += 1
+                if failures > 1:
+                    self._warn("the job events subscription failed", exc)
+            finally:
+                if pubsub is not None:
+                    try:
+                        pubsub.close()
+                    except Exception:  # a connection already gone
+                        log.debug("closing the subscription failed", exc_info=True)
+            BELL.ring_all()  # they poll until the next subscribe
+            if failures > 1:
+                time.sleep(BACKOFF_S)
+
+
+def _job_ids(data: Iterable[Any]) -> list[uuid.UUID]:
+    """The job ids in messages' data; anything else on the channel is ignored."""
+    out = []
+    for item in data:
+        try:
+            out.append(uuid.UUID(item.decode() if isinstance(item, bytes) else str(item)))
+        except (ValueError, UnicodeDecodeError, AttributeError):
+            log.debug("ignored a message on %s: %r", CHANNEL, item)
+    return out
+
+
+#: this process's listeners, one per Redis URL
+_LISTENERS: dict[str, Listener] = {}
+_LISTENERS_LOCK = threading.Lock()
+
+
+def listener(url: str) -> Listener:
+    with _LISTENERS_LOCK:
+        if url not in _LISTENERS:
+            _LISTENERS[url] = Listener(url)
+        return _LISTENERS[url]
+
+
+def _after_fork() -> None:
+    """In a forked child: no watchers yet, and fresh locks (a parent's thread may have
+    held one at the fork); each daemon starts its thread again on first use."""
+    global _LISTENERS_LOCK
+    BELL.reset()
+    _LISTENERS_LOCK = threading.Lock()
+    for daemon in list(_DAEMONS):
+        daemon._start_lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork)
 
 
 def install(db: Any, broker_url: str | None) -> None:
     """Make ``db``'s commits ring :data:`BELL`, and publish on a Redis broker."""
     db.on_commit(BELL.ring)
-    if publishes(broker_url):
-        assert broker_url is not None
-        db.on_commit(Publisher(broker_url))
-
-
-class Subscription:
-    """Messages on :data:`CHANNEL` naming one job, from Redis."""
-
-    def __init__(self, url: str, job_id: uuid.UUID) -> None:
-        import redis
-
-        self.job = str(job_id).encode()
-        self._pubsub: Any = redis.Redis.from_url(
-            url, socket_timeout=None, socket_connect_timeout=REDIS_TIMEOUT_S
-        ).pubsub(ignore_subscribe_messages=True)
-        self._pubsub.subscribe(CHANNEL)
-
-    def wait(self, timeout: float) -> bool:
-        """Block until a message names the job (True) or ``timeout`` passes (False)."""
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            message = self._pubsub.get_message(timeout=left)
-            if message is not None and message.get("data") == self.job:
-                return True
-        return False
-
-    def close(self) -> None:
-        try:
-            self._pubsub.close()
-        except Exception:  # closing a connection that is already gone
-            log.debug("closing a subscription failed", exc_info=True)
+    url = redis_url(broker_url)
+    if url is not None:
+        db.on_commit(Publisher(url))
 
 
 @contextmanager
 def waker(job_id: uuid.UUID, broker_url: str | None) -> Iterator[Callable[[float], None]]:
-    """``wake(seconds)``: return when ``job_id`` changes, or after ``seconds``.
+    """``wake(seconds)``: return when ``job_id`` may have changed, or after ``seconds``.
 
-    With a Redis broker it listens on :data:`CHANNEL` (where the workers' commits are
-    published); without one, to this process's :data:`BELL` (where an embedded job's
-    commits ring). A subscription that fails, then or later, falls back to sleeping: the
-    caller polls anyway."""
-    subscription: Subscription | None = None
-    if publishes(broker_url):
-        assert broker_url is not None
-        try:
-            subscription = Subscription(broker_url, job_id)
-        except Exception as exc:
-            log.debug("could not subscribe to job events: %s; polling", exc)
+    Waits on this process's :data:`BELL`, which an embedded job's commits ring, and, with
+    a Redis broker, this process's :class:`Listener` (started and subscribed here, before
+    the caller's first read; if Redis does not answer, the caller polls)."""
     with BELL.listen(job_id) as rung:
+        url = redis_url(broker_url)
+        if url is not None:
+            listener(url).ready()
 
         def wake(seconds: float) -> None:
-            nonlocal subscription
-            if subscription is not None:
-                try:
-                    subscription.wait(seconds)
-                    return
-                except Exception as exc:
-                    log.debug("job events subscription lost: %s; polling", exc)
-                    subscription.close()
-                    subscription = None
             rung.wait(seconds)
             rung.clear()
 
-        try:
-            yield wake
-        finally:
-            if subscription is not None:
-                subscription.close()
+        yield wake
 
 
 def _news(a: JobStatus, b: JobStatus | None) -> bool:

@@ -358,6 +358,37 @@ def test_job_events_reach_a_watcher_in_another_process(dclient: Client, chair_pl
     assert named >= 5  # submit, then plan's, generate's and finalize's commits
 
 
+def test_a_watcher_hears_events_again_after_its_subscription_is_cut(
+    dclient: Client, chair_ply: Path
+) -> None:
+    """Redis drops the process's subscription (a restart, a failover, CLIENT KILL): the
+    listener subscribes again, and a watcher polling only every 30 s still sees the next
+    job's stages as they happen."""
+    import os
+    import time
+
+    import redis
+
+    from worker import events
+
+    prompt = dclient.upload_prompt(chair_ply)
+    first = dclient.submit(GenerateRequest(prompt=prompt, seed=31))
+    assert list(dclient.events(first, timeout=180, poll=30.0))[-1].state is JobState.succeeded
+    r = redis.Redis.from_url(str(dclient.settings.broker_url))
+    name = f"meshrag-events-listen:{os.getpid()}"
+    ours = [c["id"] for c in r.client_list() if c.get("name") == name]
+    assert len(ours) == 1  # one subscription for the process, however many watchers
+    r.execute_command("CLIENT", "KILL", "ID", ours[0])
+    t0 = time.monotonic()
+    job = dclient.submit(GenerateRequest(prompt=prompt, seed=32))
+    seen = list(dclient.events(job, timeout=180, poll=30.0))
+    assert seen[-1].state is JobState.succeeded, seen[-1].error
+    assert time.monotonic() - t0 < events.BACKOFF_S + 20.0
+    assert {"generate", "retrieve"} <= {e.stage for e in seen}
+    again = [c["id"] for c in r.client_list() if c.get("name") == name]
+    assert len(again) == 1 and again != ours
+
+
 def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
     """Queued behind a long job on the one front worker, a job is canceled before it runs."""
     prompt = dclient.upload_prompt(chair_ply)

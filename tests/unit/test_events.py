@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import socket
 import time
 import uuid
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -184,30 +186,72 @@ def test_status_follow_prints_a_line_per_event_then_the_status(
     assert final["result"]["version"] == 1
 
 
-def test_a_publisher_whose_broker_is_away_never_raises_and_backs_off() -> None:
-    now = [100.0]
-    pub = events.Publisher("redis://127.0.0.1:1/0", clock=lambda: now[0])  # nothing listens
+@pytest.fixture
+def silent_redis() -> Iterator[str]:
+    """A URL whose server accepts connections and never answers (a Redis paused, or a
+    load balancer whose Redis is gone)."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(64)  # never accepted: connects succeed, replies never come
+    try:
+        yield f"redis://127.0.0.1:{server.getsockname()[1]}/0"
+    finally:
+        server.close()
+
+
+def test_a_commit_never_waits_on_a_silent_broker(silent_redis: str) -> None:
+    pub = events.Publisher(silent_redis)
     t0 = time.monotonic()
-    assert pub([uuid.uuid4()]) is False
-    assert time.monotonic() - t0 < 5 * events.REDIS_TIMEOUT_S
+    for _ in range(50):
+        pub([uuid.uuid4()])  # a commit's listener: it only queues the ids
+    assert time.monotonic() - t0 < 0.1
+
+
+def test_a_publish_fails_within_its_timeout_and_backs_off(silent_redis: str) -> None:
+    now = [100.0]
+    pub = events.Publisher(silent_redis, clock=lambda: now[0])
+    t0 = time.monotonic()
+    assert pub.send([uuid.uuid4()]) is False
+    assert time.monotonic() - t0 < 4 * events.REDIS_TIMEOUT_S
     tried: list[int] = []
-    pub._client = lambda: tried.append(1) or (_ for _ in ()).throw(OSError("x"))  # type: ignore[method-assign]
-    now[0] += events.PUBLISH_BACKOFF_S / 2
-    assert pub([uuid.uuid4()]) is False and tried == []  # backing off: not even tried
-    now[0] += events.PUBLISH_BACKOFF_S
-    assert pub([uuid.uuid4()]) is False and tried == [1]
+
+    class Broken:
+        def pipeline(self, **_: object) -> None:
+            tried.append(1)
+            raise OSError("still away")
+
+    pub._client = Broken()
+    now[0] += events.BACKOFF_S / 2
+    assert pub.send([uuid.uuid4()]) is False and tried == []  # backing off: not even tried
+    now[0] += events.BACKOFF_S
+    assert pub.send([uuid.uuid4()]) is False and tried == [1]
 
 
-def test_a_waker_whose_broker_is_away_sleeps_instead() -> None:
-    with events.waker(uuid.uuid4(), "redis://127.0.0.1:1/0") as wake:
-        t0 = time.monotonic()
-        wake(0.2)
-        assert 0.15 < time.monotonic() - t0 < 2.0
+def test_watching_with_a_silent_broker_polls_and_a_finished_job_needs_no_broker(
+    silent_redis: str, tmp_path: Path
+) -> None:
+    settings = Settings.from_env(
+        {"MESHRAG_HOME": str(tmp_path / "home"), "MESHRAG_BROKER_URL": silent_redis}
+    )
+    client = Client(settings)
+    with client.rt.db.session() as s:
+        done = _new_job(s)
+        repo.cancel_job(s, done)
+        running = _new_job(s)
+        repo.start_stage(s, running, "segment")
+    t0 = time.monotonic()
+    assert client.wait(done, timeout=60).state is JobState.canceled
+    assert [e.state for e in client.events(done)] == [JobState.canceled]
+    assert time.monotonic() - t0 < 0.5  # no subscription was opened
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError):
+        list(client.events(running, timeout=1.0, poll=0.2))
+    assert time.monotonic() - t0 < 1.0 + 4 * events.REDIS_TIMEOUT_S  # it did not hang
 
 
-def test_only_redis_brokers_publish() -> None:
-    assert events.publishes("redis://localhost:6379/0")
-    assert events.publishes("rediss://h:6380/1")
-    assert not events.publishes(None)
-    assert not events.publishes("memory://")
-    assert not events.publishes("amqp://guest@localhost//")
+def test_which_brokers_carry_events() -> None:
+    assert events.redis_url("redis://localhost:6379/0") == "redis://localhost:6379/0"
+    assert events.redis_url("rediss://h:6380/1") == "rediss://h:6380/1"
+    assert events.redis_url("redis+socket:///run/redis.sock") == "unix:///run/redis.sock"
+    for other in (None, "", "memory://", "amqp://guest@localhost//", "sentinel://h:26379"):
+        assert events.redis_url(other) is None
