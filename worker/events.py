@@ -28,7 +28,6 @@ import queue
 import threading
 import time
 import uuid
-import weakref
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -91,8 +90,6 @@ class Bell:
 
 
 BELL = Bell()
-#: every publisher and listener of this process (their locks are renewed after a fork)
-_DAEMONS: weakref.WeakSet[_Daemon] = weakref.WeakSet()
 
 
 def redis_url(broker_url: str | None) -> str | None:
@@ -150,7 +147,6 @@ class _Daemon:
     def __init__(self) -> None:
         self._pid: int | None = None
         self._start_lock = threading.Lock()
-        _DAEMONS.add(self)
 
     def _started(self) -> bool:
         """Start the thread unless it runs in this process; whether it was started now."""
@@ -296,13 +292,22 @@ def _job_ids(data: Iterable[Any]) -> list[uuid.UUID]:
     return out
 
 
-#: this process's listeners, one per Redis URL
+#: this process's publishers and listeners, one of each per Redis URL (however many
+#: Clients and Databases it makes: a web app that makes a Client per request)
+_PUBLISHERS: dict[str, Publisher] = {}
 _LISTENERS: dict[str, Listener] = {}
-_LISTENERS_LOCK = threading.Lock()
+_REGISTRY_LOCK = threading.Lock()
+
+
+def publisher(url: str) -> Publisher:
+    with _REGISTRY_LOCK:
+        if url not in _PUBLISHERS:
+            _PUBLISHERS[url] = Publisher(url)
+        return _PUBLISHERS[url]
 
 
 def listener(url: str) -> Listener:
-    with _LISTENERS_LOCK:
+    with _REGISTRY_LOCK:
         if url not in _LISTENERS:
             _LISTENERS[url] = Listener(url)
         return _LISTENERS[url]
@@ -311,10 +316,10 @@ def listener(url: str) -> Listener:
 def _after_fork() -> None:
     """In a forked child: no watchers yet, and fresh locks (a parent's thread may have
     held one at the fork); each daemon starts its thread again on first use."""
-    global _LISTENERS_LOCK
+    global _REGISTRY_LOCK
     BELL.reset()
-    _LISTENERS_LOCK = threading.Lock()
-    for daemon in list(_DAEMONS):
+    _REGISTRY_LOCK = threading.Lock()
+    for daemon in [*_PUBLISHERS.values(), *_LISTENERS.values()]:
         daemon._start_lock = threading.Lock()
 
 
@@ -327,7 +332,7 @@ def install(db: Any, broker_url: str | None) -> None:
     db.on_commit(BELL.ring)
     url = redis_url(broker_url)
     if url is not None:
-        db.on_commit(Publisher(url))
+        db.on_commit(publisher(url))
 
 
 @contextmanager

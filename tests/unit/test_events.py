@@ -255,3 +255,22 @@ def test_which_brokers_carry_events() -> None:
     assert events.redis_url("redis+socket:///run/redis.sock") == "unix:///run/redis.sock"
     for other in (None, "", "memory://", "amqp://guest@localhost//", "sentinel://h:26379"):
         assert events.redis_url(other) is None
+
+
+def test_many_clients_share_one_publisher_thread(tmp_path: Path) -> None:
+    """A web app that makes a Client per request must not make a thread (and a Redis
+    connection) per Client."""
+    import threading
+
+    url = "redis://127.0.0.1:1/1"  # nothing listens: the publishes fail, quietly
+    before = [t.name for t in threading.enumerate()].count("meshrag-events-publish")
+    for _ in range(20):
+        settings = Settings.from_env(
+            {"MESHRAG_HOME": str(tmp_path / "home"), "MESHRAG_BROKER_URL": url}
+        )
+        client = Client(settings)
+        with client.rt.db.session() as s:
+            _new_job(s)
+        client.rt.db.dispose()
+    after = [t.name for t in threading.enumerate()].count("meshrag-events-publish")
+    assert after == before + 1
