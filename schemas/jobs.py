@@ -5,6 +5,7 @@ from __future__ import annotations
 import uuid
 from datetime import datetime
 from enum import StrEnum
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -55,6 +56,9 @@ class JobResult(BaseModel):
 class JobStatus(BaseModel):
     job_id: uuid.UUID
     asset_id: uuid.UUID | None
+    kind: Literal["generate", "edit"] = Field(
+        default="generate", description="a new version from a prompt, or an edit of one"
+    )
     state: JobState
     stage: str | None = None
     progress: float = Field(ge=0.0, le=1.0, default=0.0)

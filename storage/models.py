@@ -41,6 +41,12 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+def as_utc(t: datetime) -> datetime:
+    """A timestamp read back, in UTC: SQLite hands them back naive (they were written in
+    UTC), PostgreSQL in the session's time zone."""
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
+
+
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING)
     type_annotation_map: ClassVar[dict[Any, Any]] = {
@@ -62,14 +68,18 @@ class Blob(Base):
 
 class Asset(Base):
     __tablename__ = "assets"
+    #: listings are newest first, paged by (created_at, id) (``repo.list_assets``)
+    __table_args__ = (
+        Index("ix_assets_page", "created_at", "id"),
+        Index("ix_assets_name_page", "name", "created_at", "id"),
+    )
 
     id: Mapped[uuid.UUID] = mapped_column(Uuid, primary_key=True, default=uuid.uuid4)
-    name: Mapped[str | None] = mapped_column(String(200), index=True)
+    name: Mapped[str | None] = mapped_column(String(200))
     head_version_id: Mapped[uuid.UUID | None] = mapped_column(
         Uuid, ForeignKey("asset_versions.id", use_alter=True, name="fk_assets_head_version")
     )
-    #: indexed: listings are newest first (``repo.list_assets``)
-    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
@@ -91,10 +101,17 @@ class AssetVersion(Base):
 
 class Job(Base):
     __tablename__ = "jobs"
+    #: listings are newest first, paged by (created_at, id) (``repo.list_jobs``): all jobs,
+    #: an asset's, those in some states (the last two also serve lookups by asset, status)
+    __table_args__ = (
+        Index("ix_jobs_page", "created_at", "id"),
+        Index("ix_jobs_asset_page", "asset_id", "created_at", "id"),
+        Index("ix_jobs_status_page", "status", "created_at", "id"),
+    )
 
     id: Mapped[uuid.UUID] = mapped_column(Uuid, primary_key=True, default=uuid.uuid4)
     kind: Mapped[str] = mapped_column(String(32), default="generate")
-    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued")
     stage: Mapped[str | None] = mapped_column(String(32))
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     priority: Mapped[int] = mapped_column(Integer, default=5)
@@ -106,7 +123,7 @@ class Job(Base):
     request_hash: Mapped[str] = mapped_column(String(64))
     stage_seconds: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     task_seconds: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    asset_id: Mapped[uuid.UUID | None] = mapped_column(Uuid, ForeignKey("assets.id"), index=True)
+    asset_id: Mapped[uuid.UUID | None] = mapped_column(Uuid, ForeignKey("assets.id"))
     base_version_id: Mapped[uuid.UUID | None] = mapped_column(
         Uuid, ForeignKey("asset_versions.id", use_alter=True, name="fk_jobs_base_version")
     )
@@ -119,8 +136,7 @@ class Job(Base):
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     #: embedded mode: the process (``host:pid``) whose thread runs the job; None on Celery
     runner: Mapped[str | None] = mapped_column(String(200))
-    #: indexed: listings are newest first (``repo.list_jobs``)
-    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()
     finished_at: Mapped[datetime | None] = mapped_column()

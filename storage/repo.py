@@ -21,10 +21,12 @@ from sqlalchemy import (
     or_,
     select,
     true,
+    tuple_,
     update,
 )
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased
+from sqlalchemy.sql import Select
 
 from schemas.blobs import BlobRef
 from schemas.errors import Conflict, ErrorCode, ErrorInfo, InvalidRequest, NotFound
@@ -981,7 +983,31 @@ def _page_after(
     created = session.scalar(select(model.created_at).where(model.id == before))
     if created is None:
         raise NotFound(f"{what} {before} does not exist (the page continues after it)")
-    return or_(model.created_at < created, and_(model.created_at == created, model.id < before))
+    # one row comparison, which an index on (created_at, id) can start its scan at (an
+    # OR of the two cases is filtered row by row, from the newest)
+    return tuple_(model.created_at, model.id) < tuple_(
+        bindparam(None, created, type_=model.created_at.type),
+        bindparam(None, before, type_=model.id.type),
+    )
+
+
+def assets_page(
+    session: Session,
+    *,
+    name: str | None = None,
+    limit: int = 50,
+    before: uuid.UUID | None = None,
+) -> Select[Asset, int]:
+    """The statement of :func:`list_assets`."""
+    head = aliased(AssetVersion)
+    stmt = (
+        select(Asset, head.number)
+        .outerjoin(head, head.id == Asset.head_version_id)
+        .where(_page_after(session, Asset, before, "asset"))
+        .order_by(Asset.created_at.desc(), Asset.id.desc())
+        .limit(limit)
+    )
+    return stmt if name is None else stmt.where(Asset.name == name)
 
 
 def list_assets(
@@ -993,17 +1019,31 @@ def list_assets(
 ) -> list[tuple[Asset, int | None]]:
     """Assets newest first, with their head version's number (None: no version yet), up
     to ``limit``; with ``name``, only the assets of that name; after asset ``before``."""
-    head = aliased(AssetVersion)
+    stmt = assets_page(session, name=name, limit=limit, before=before)
+    return [(a, n) for a, n in session.execute(stmt).all()]
+
+
+def jobs_page(
+    session: Session,
+    *,
+    asset_id: uuid.UUID | None = None,
+    states: Sequence[str] | None = None,
+    limit: int = 50,
+    before: uuid.UUID | None = None,
+) -> Select[Job]:
+    """The statement of :func:`list_jobs`."""
     stmt = (
-        select(Asset, head.number)
-        .outerjoin(head, head.id == Asset.head_version_id)
-        .where(_page_after(session, Asset, before, "asset"))
-        .order_by(Asset.created_at.desc(), Asset.id.desc())
+        select(Job)
+        .where(_page_after(session, Job, before, "job"))
+        .order_by(Job.created_at.desc(), Job.id.desc())
         .limit(limit)
     )
-    if name is not None:
-        stmt = stmt.where(Asset.name == name)
-    return [(a, n) for a, n in session.execute(stmt).all()]
+    if asset_id is not None:
+        get_asset(session, asset_id)
+        stmt = stmt.where(Job.asset_id == asset_id)
+    if states is not None:
+        stmt = stmt.where(Job.status.in_(list(states)))
+    return stmt
 
 
 def list_jobs(
@@ -1016,15 +1056,5 @@ def list_jobs(
 ) -> Sequence[Job]:
     """Jobs newest first, up to ``limit``: of one asset (NotFound for an unknown one), in
     ``states``, after job ``before``."""
-    stmt = (
-        select(Job)
-        .where(_page_after(session, Job, before, "job"))
-        .order_by(Job.created_at.desc(), Job.id.desc())
-        .limit(limit)
-    )
-    if asset_id is not None:
-        get_asset(session, asset_id)
-        stmt = stmt.where(Job.asset_id == asset_id)
-    if states:
-        stmt = stmt.where(Job.status.in_(list(states)))
+    stmt = jobs_page(session, asset_id=asset_id, states=states, limit=limit, before=before)
     return session.scalars(stmt).all()

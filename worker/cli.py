@@ -510,6 +510,12 @@ def _listing(rows: list[Any], as_json: bool, header: str, line: Callable[[Any], 
     return 0
 
 
+def _first_line(text: str) -> str:
+    """A message's first line, for a table row (the rest: ``--json``)."""
+    lines = text.splitlines()
+    return lines[0] + (" …" if len(lines) > 1 else "") if lines else ""
+
+
 def _when(t: Any) -> str:
     return f"{t.isoformat(timespec='seconds'):<25}"
 
@@ -541,7 +547,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         asset = str(r.asset_id) if r.asset_id else "-"
         return (
             f"{r.job_id!s:<36}  {r.state.value:<9} {stage:<14} {asset:<36}  "
-            f"{_when(r.created_at)}" + (f" {r.error.message}" if r.error else "")
+            f"{_when(r.created_at)}" + (f" {_first_line(r.error.message)}" if r.error else "")
         )
 
     header = f"{'job':<36}  {'state':<9} {'stage':<14} {'asset':<36}  {'created':<25} error"

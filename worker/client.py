@@ -12,7 +12,6 @@ import hashlib
 import json
 import uuid
 from collections.abc import Callable, Iterator
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
@@ -41,15 +40,10 @@ from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import BlobStoreUnavailable
 from storage.gc import Collected, collect
-from storage.models import Asset, AssetVersion
+from storage.models import Asset, AssetVersion, as_utc
 from worker.config import ConfigError, Settings
 from worker.pipeline.plugins import Registry
 from worker.service import Runtime, fail, put_blob
-
-
-def _utc(t: datetime) -> datetime:
-    """SQLite hands timestamps back naive; they were written in UTC."""
-    return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
 def _request_hash(request: GenerateRequest | EditRequest) -> str:
@@ -625,11 +619,15 @@ class Client:
         before: uuid.UUID | str | None = None,
     ) -> list[JobStatus]:
         """Jobs newest first, up to ``limit`` (1–1000): of one asset (an asset page's edits
-        in flight, and the failed ones with their messages), in some ``states``. The next
-        page: ``before`` = the last job of this one."""
+        in flight, and the failed ones with their messages), in some ``states`` (an empty
+        list: none). The next page: ``before`` = the last job of this one. A job submitted
+        again after the broker was away at its first submit counts as new (it moves to
+        the top)."""
         wanted = _states(states)
         aid = parse_id(asset_id, "asset") if asset_id is not None else None
         after = parse_id(before, "job") if before is not None else None
+        if wanted == []:  # no state chosen (a form with no box ticked): no job
+            return []
         with self.rt.db.session() as s:
             rows = repo.list_jobs(
                 s, asset_id=aid, states=wanted, limit=_page_size(limit), before=after
@@ -807,6 +805,7 @@ def _job_status(job: Any) -> JobStatus:
     return JobStatus(
         job_id=job.id,
         asset_id=job.asset_id,
+        kind=job.kind,
         state=JobState(job.status),
         stage=job.stage,
         progress=min(max(job.progress or 0.0, 0.0), 1.0),
@@ -815,15 +814,15 @@ def _job_status(job: Any) -> JobStatus:
         result=JobResult.model_validate(job.result) if job.result else None,
         stage_seconds=job.stage_seconds or {},
         task_seconds=job.task_seconds or {},
-        created_at=_utc(job.created_at),
-        updated_at=_utc(job.updated_at),
-        finished_at=_utc(job.finished_at) if job.finished_at else None,
+        created_at=as_utc(job.created_at),
+        updated_at=as_utc(job.updated_at),
+        finished_at=as_utc(job.finished_at) if job.finished_at else None,
     )
 
 
 def _asset_info(asset: Asset, head: int | None) -> AssetInfo:
     return AssetInfo(
-        asset_id=asset.id, name=asset.name, head=head, created_at=_utc(asset.created_at)
+        asset_id=asset.id, name=asset.name, head=head, created_at=as_utc(asset.created_at)
     )
 
 
@@ -839,7 +838,7 @@ def _states(states: list[JobState | str] | None) -> list[str] | None:
     """Job state names, checked (InvalidRequest naming the unknown one and the known)."""
     if states is None:
         return None
-    if isinstance(states, str):  # one state given bare: a str is a list of letters
+    if isinstance(states, str | JobState):  # one state given bare: a str is a list of letters
         states = [states]
     out = []
     for state in states:

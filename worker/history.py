@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import uuid
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ from schemas.fields import AssetName, Message, Text
 from schemas.results import PartManifest, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import put_many
-from storage.models import AssetVersion
+from storage.models import AssetVersion, as_utc
 from worker.service import Runtime
 
 #: A kept part whose transform differs by more than this (any entry) counts as moved.
@@ -39,11 +38,6 @@ def checked_field(kind: Any, value: str, what: str) -> str:
     except ValidationError as exc:
         problem = exc.errors()[0]["msg"].removeprefix("Value error, ")
         raise InvalidRequest(f"{what} {value[:40]!r}: {problem}") from None
-
-
-def _utc(t: datetime) -> datetime:
-    """SQLite hands timestamps back naive; they were written in UTC."""
-    return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
 def version_info(
@@ -63,7 +57,7 @@ def version_info(
         number=version.number,
         parent=parent,
         job_id=version.job_id,
-        created_at=_utc(version.created_at),
+        created_at=as_utc(version.created_at),
         message=version.message,
         parts=int(stats.get("parts", 0)),
         faces=int(stats.get("faces", 0)),

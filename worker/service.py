@@ -31,6 +31,7 @@ from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
+from storage.models import as_utc
 from worker import events
 from worker.config import Settings, unusable_blob_store
 from worker.pipeline.types import IntArray, PointCloud
@@ -529,17 +530,10 @@ def _settle(
             s, job_id, stages=stages, tasks=tasks, base=state.seconds, progress=state.progress
         )
     takeable = any(
-        p.status == "pending" or _aware(p.claimed_at or lease_cutoff) < lease_cutoff
+        p.status == "pending" or as_utc(p.claimed_at or lease_cutoff) < lease_cutoff
         for p in open_parts
     )
     return result, takeable, state.progress
-
-
-def _aware(t: Any) -> Any:
-    """SQLite hands timestamps back naive (they are UTC)."""
-    from datetime import UTC
-
-    return t.replace(tzinfo=UTC) if t.tzinfo is None else t
 
 
 def _worth_waiting(rt: Runtime, s: Any) -> bool:
@@ -1157,7 +1151,7 @@ def reap(
             if depths[queue] > 0:
                 out.append((job_id, "waiting"))
                 continue
-        created = _aware(created)
+        created = as_utc(created)
         left = created > never_started if queued else attempts < rt.settings.max_attempts
         if requeue is not None and left:
             try:

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 import uuid
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import pytest
-from sqlalchemy import update
+from sqlalchemy import text, update
 
 from schemas import GenerateRequest, JobState, PointCloudPrompt
 from schemas.errors import InvalidRequest, NotFound
@@ -92,6 +94,32 @@ def test_jobs_of_an_asset_and_in_states(client: Client) -> None:
     assert len(client.jobs(states=[JobState.queued, "canceled"])) == 12
     assert len(client.jobs(states="queued")) == 11  # one state, bare
     assert client.jobs(asset_id=ids[1], states=["running"]) == []
+    assert client.jobs(states=[]) == []  # no state chosen: no job, not every job
+    assert {j.kind for j in everything} == {"generate"}
+
+
+def _plan(s: Any, stmt: Any) -> str:
+    """SQLite's plan for ``stmt`` (its details, one string)."""
+    sql = stmt.compile(s.get_bind(), compile_kwargs={"literal_binds": True})
+    return " | ".join(str(row[-1]) for row in s.execute(text(f"EXPLAIN QUERY PLAN {sql}")))
+
+
+def test_deep_pages_start_at_their_cursor_in_the_index(client: Client) -> None:
+    """A page after row N is a range search in a (…, created_at, id) index, not a walk
+    over the N newer rows: a page's cost must not grow with its depth."""
+    ids = _rows(client, 3, 2)
+    job = client.jobs(limit=3)[-1].job_id
+    asset = client.assets(limit=2)[-1].asset_id
+    with client.rt.db.session() as s:
+        plans = {
+            "ix_jobs_page": _plan(s, repo.jobs_page(s, before=job)),
+            "ix_jobs_asset_page": _plan(s, repo.jobs_page(s, before=job, asset_id=ids[0])),
+            "ix_jobs_status_page": _plan(s, repo.jobs_page(s, before=job, states=["queued"])),
+            "ix_assets_page": _plan(s, repo.assets_page(s, before=asset)),
+            "ix_assets_name_page": _plan(s, repo.assets_page(s, before=asset, name="chair")),
+        }
+    for index, plan in plans.items():
+        assert re.search(rf"SEARCH \w+ USING INDEX {index} \(.*\(created_at,id\)<", plan), plan
 
 
 def test_an_asset_page_shows_its_versions_head_and_failed_jobs(
@@ -153,3 +181,30 @@ def test_cli_jobs_and_assets(
     assert text[0].split()[:3] == ["job", "state", "stage"] and len(text) == 1 + 6
     assert cli.main(["jobs", "--limit", "0"]) == 2
     assert "limit must be a whole number" in capsys.readouterr().err
+
+
+def test_timestamps_come_back_in_utc_whatever_the_session_zone() -> None:
+    from datetime import timezone
+
+    from storage.models import as_utc
+
+    kolkata = datetime(2026, 12, 13, 10, 43, tzinfo=timezone(timedelta(hours=5, minutes=30)))
+    assert as_utc(kolkata) == kolkata and as_utc(kolkata).utcoffset() == timedelta(0)
+    assert as_utc(datetime(2026, 12, 13, 5, 13)) == datetime(2026, 12, 13, 5, 13, tzinfo=UTC)
+
+
+def test_a_multi_line_error_keeps_the_jobs_table_one_row_per_job(
+    client: Client, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from schemas.errors import ErrorCode, ErrorInfo
+
+    _rows(client, 1, 1)
+    [job] = client.jobs()
+    with client.rt.db.session() as s:
+        info = ErrorInfo(code=ErrorCode.invalid_prompt, message="PLY header:\nline 2: nonsense")
+        repo.fail_job(s, job.job_id, info)
+    assert cli.main(["jobs"]) == 0
+    _header, row = capsys.readouterr().out.splitlines()
+    assert row.endswith("PLY header: …")
+    assert cli.main(["jobs", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)[0]["error"]["message"] == info.message

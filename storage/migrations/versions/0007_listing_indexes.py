@@ -1,5 +1,6 @@
-"""Indexes for listings: assets and jobs newest first, assets by name
-(``Client.assets``, ``Client.jobs``).
+"""Indexes for listings, newest first and paged by (created_at, id): assets (all, by
+name) and jobs (all, of an asset, in some states). The jobs' indexes on asset_id and
+status alone are replaced by the ones that start with them.
 
 Revision ID: 0007
 Revises: 0006
@@ -17,12 +18,19 @@ depends_on = None
 
 
 def upgrade() -> None:
-    op.create_index("ix_assets_created_at", "assets", ["created_at"])
-    op.create_index("ix_assets_name", "assets", ["name"])
-    op.create_index("ix_jobs_created_at", "jobs", ["created_at"])
+    op.create_index("ix_assets_page", "assets", ["created_at", "id"])
+    op.create_index("ix_assets_name_page", "assets", ["name", "created_at", "id"])
+    op.create_index("ix_jobs_page", "jobs", ["created_at", "id"])
+    op.create_index("ix_jobs_asset_page", "jobs", ["asset_id", "created_at", "id"])
+    op.create_index("ix_jobs_status_page", "jobs", ["status", "created_at", "id"])
+    op.drop_index("ix_jobs_asset_id", table_name="jobs")
+    op.drop_index("ix_jobs_status", table_name="jobs")
 
 
 def downgrade() -> None:
-    op.drop_index("ix_jobs_created_at", table_name="jobs")
-    op.drop_index("ix_assets_name", table_name="assets")
-    op.drop_index("ix_assets_created_at", table_name="assets")
+    op.create_index("ix_jobs_status", "jobs", ["status"])
+    op.create_index("ix_jobs_asset_id", "jobs", ["asset_id"])
+    for name in ("ix_jobs_status_page", "ix_jobs_asset_page", "ix_jobs_page"):
+        op.drop_index(name, table_name="jobs")
+    op.drop_index("ix_assets_name_page", table_name="assets")
+    op.drop_index("ix_assets_page", table_name="assets")
