@@ -137,6 +137,35 @@ def job_changed(session: Session, job_id: uuid.UUID) -> None:
     session.info.setdefault(CHANGED_JOBS, set()).add(job_id)
 
 
+#: ``session.info`` key: the commit listeners of the Database that made the session
+_LISTENERS = "meshrag.commit_listeners"
+
+
+class _Session(Session):
+    """The sessions a Database makes. Its commit events are registered once, on this
+    class: a listener registered per Database (on its sessionmaker) would be held by
+    SQLAlchemy's event registry for ever, and with it the Database, its engine and its
+    pooled connections (a web app that makes a Client per request ran out of them)."""
+
+
+@event.listens_for(_Session, "after_commit")
+def _committed(session: Session) -> None:
+    changed = session.info.pop(CHANGED_JOBS, None)
+    if not changed:
+        return
+    ids = frozenset(changed)
+    for listener in session.info.get(_LISTENERS, ()):
+        try:
+            listener(ids)
+        except Exception:
+            log.warning("a commit listener failed", exc_info=True)
+
+
+@event.listens_for(_Session, "after_rollback")
+def _rolled_back(session: Session) -> None:
+    session.info.pop(CHANGED_JOBS, None)
+
+
 class Database:
     """One engine and its session factory."""
 
@@ -144,10 +173,14 @@ class Database:
         self.url = url
         self.engine = make_engine(url)
         _ENGINES.add(self.engine)
-        self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._listeners: list[JobListener] = []
-        event.listen(self._sessions, "after_commit", self._committed)
-        event.listen(self._sessions, "after_rollback", self._rolled_back)
+        # each session's info is a copy of this dict: it shares the one list
+        self._sessions = sessionmaker(
+            self.engine,
+            class_=_Session,
+            expire_on_commit=False,
+            info={_LISTENERS: self._listeners},
+        )
 
     def on_commit(self, listener: JobListener) -> None:
         """Call ``listener(job_ids)`` after each commit that changed jobs' rows (never for
@@ -155,21 +188,6 @@ class Database:
         outside the transaction; an exception it raises is logged, not raised (the commit
         stands)."""
         self._listeners.append(listener)
-
-    def _committed(self, session: Session) -> None:
-        changed = session.info.pop(CHANGED_JOBS, None)
-        if not changed:
-            return
-        ids = frozenset(changed)
-        for listener in self._listeners:
-            try:
-                listener(ids)
-            except Exception:
-                log.warning("a commit listener failed", exc_info=True)
-
-    @staticmethod
-    def _rolled_back(session: Session) -> None:
-        session.info.pop(CHANGED_JOBS, None)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

@@ -660,9 +660,9 @@ class Client:
 
         Woken by the job's events (:mod:`worker.events`), and reading the database at least
         every ``poll`` seconds. A database that stops answering meanwhile (a restart, a
-        failover) is asked again, at most every 0.5 s, until ``timeout``: the job runs on,
-        and its status is read when the database is back. Unavailable if it is still away
-        at the deadline.
+        failover) is asked again every ``poll`` seconds (at least 0.5) until ``timeout``:
+        the job runs on, and its status is read when the database is back. Unavailable if
+        it is still away at the deadline.
         """
         *_, last = self._watch(job_id, timeout, poll)  # the last one is finished
         return last
@@ -676,7 +676,7 @@ class Client:
         or server-sent events from a web backend.
 
         Each change wakes the watcher (with a Redis broker, through its pub/sub channel
-        ``worker.events.CHANNEL``; embedded, in this process); the database is read at
+        ``meshrag:jobs:<db>``; embedded, in this process); the database is read at
         least every ``poll`` seconds as well, so a lost wake-up only delays an event.
         TimeoutError and Unavailable as :meth:`wait`; a malformed id or a bad ``poll``
         raise at the call, not at the first event. The watchers of a process share one

@@ -6,7 +6,8 @@ message. Events only say "look again". Every commit that changes a job's row
 
 * the :data:`BELL` of this process: an embedded job runs on a thread of the process that
   submitted it, so its watchers there wake at once;
-* with a Redis broker, a ``PUBLISH`` of the job's id on the channel :data:`CHANNEL`, sent
+* with a Redis broker, a ``PUBLISH`` of the job's id on ``meshrag:jobs:<db>`` (the broker's
+  database number: :func:`channel`), sent
   by a thread of the committing process (a commit never waits on Redis), so watchers in
   other processes (a web backend, the CLI) wake as soon as a worker commits. Each process
   with watchers holds one subscription (:class:`Listener`, a thread), which rings the
@@ -16,12 +17,13 @@ message. Events only say "look again". Every commit that changes a job's row
 message lost (Redis restarting, a broker that is not Redis, embedded jobs of another
 process) delays an event by at most ``poll``, and loses nothing.
 
-A web backend that pushes events to many browsers can subscribe once to :data:`CHANNEL`
+A web backend that pushes events to many browsers can subscribe once to that channel
 itself: each message's data is a job id (ASCII), and ``Client.status`` reads the rest.
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import queue
@@ -37,8 +39,8 @@ from schemas.jobs import JobStatus
 
 log = logging.getLogger("meshrag.events")
 
-#: the Redis channel on which every changed job's id is published
-CHANNEL = "meshrag:jobs"
+#: every changed job's id is published on ``meshrag:jobs:<the broker's database>``
+CHANNEL_PREFIX = "meshrag:jobs"
 #: after a failed publish or subscribe, seconds before this process tries again
 BACKOFF_S = 1.0
 #: a Redis connect, command or reply that takes longer fails
@@ -92,20 +94,46 @@ class Bell:
 BELL = Bell()
 
 
+#: Celery's ``ssl_cert_reqs`` values, as redis-py spells them
+_CERT_REQS = {"CERT_NONE": "none", "CERT_OPTIONAL": "optional", "CERT_REQUIRED": "required"}
+
+
 def redis_url(broker_url: str | None) -> str | None:
     """The URL redis-py opens for this broker, or None when events do not go through it
     (no broker, or not Redis: memory, AMQP, Sentinel). Celery's ``redis+socket:///path``
-    is redis-py's ``unix:///path``."""
+    is redis-py's ``unix:///path``; kombu's ``virtual_host`` query (a socket broker's
+    database) becomes ``db``, and ``ssl_cert_reqs=CERT_REQUIRED`` redis-py's
+    ``required``."""
+    from urllib.parse import parse_qsl, urlencode, urlsplit
+
     if not broker_url:
         return None
-    scheme, sep, rest = str(broker_url).partition("://")
-    if not sep:
+    parts = urlsplit(str(broker_url))
+    if parts.scheme not in ("redis", "rediss", "redis+socket"):
         return None
-    if scheme in ("redis", "rediss"):
-        return str(broker_url)
-    if scheme == "redis+socket":
-        return f"unix://{rest}"
-    return None
+    query = []
+    for key, value in parse_qsl(parts.query, keep_blank_values=True):
+        if key == "virtual_host":
+            key, value = "db", value.strip("/")
+        elif key == "ssl_cert_reqs":
+            value = _CERT_REQS.get(value, value)
+        query.append((key, value))
+    scheme = "unix" if parts.scheme == "redis+socket" else parts.scheme
+    tail = f"?{urlencode(query)}" if query else ""
+    return f"{scheme}://{parts.netloc}{parts.path}{tail}"  # urlunsplit drops an empty host
+
+
+def channel(url: str) -> str:
+    """The channel of a Redis URL's database: ``meshrag:jobs:<db>``. Pub/sub ignores the
+    database a client selected, so deployments that share one Redis server on different
+    databases (staging on 1, production on 0) would otherwise hear each other's jobs."""
+    from urllib.parse import parse_qs, urlsplit
+
+    parts = urlsplit(url)
+    db = parse_qs(parts.query).get("db", [""])[0]
+    if not db and parts.scheme in ("redis", "rediss"):
+        db = parts.path.strip("/")
+    return f"{CHANNEL_PREFIX}:{db or 0}"
 
 
 def _redis(url: str, role: str) -> Any:
@@ -117,6 +145,7 @@ def _redis(url: str, role: str) -> Any:
         socket_timeout=REDIS_TIMEOUT_S,
         socket_connect_timeout=REDIS_TIMEOUT_S,
         health_check_interval=HEALTH_CHECK_S,
+        socket_keepalive=True,
         client_name=f"meshrag-events-{role}:{os.getpid()}",
     )
 
@@ -166,15 +195,18 @@ class _Daemon:
 
 
 class Publisher(_Daemon):
-    """Publishes changed jobs' ids on :data:`CHANNEL` from a thread: the committing thread
+    """Publishes changed jobs' ids on :func:`channel` from a thread: the committing thread
     only queues them. Never raises; while Redis is away (a failed publish), ids are
     dropped for :data:`BACKOFF_S` and watchers wait for their next poll."""
 
     name = "meshrag-events-publish"
 
     def __init__(self, url: str, clock: Callable[[], float] = time.monotonic) -> None:
+        import redis  # noqa: F401  # now: imported first at exit (a flush), it cannot load
+
         super().__init__()
         self.url = url
+        self.channel = channel(url)
         self.clock = clock
         self._client: Any = None
         self._skip_until = 0.0
@@ -182,12 +214,23 @@ class Publisher(_Daemon):
         self._forked()
 
     def _forked(self) -> None:
-        self._queue: queue.SimpleQueue[frozenset[uuid.UUID]] = queue.SimpleQueue()
+        #: ids to publish, or an Event to set once what came before it is sent (flush)
+        self._queue: queue.SimpleQueue[frozenset[uuid.UUID] | threading.Event] = queue.SimpleQueue()
         self._client = None
 
     def __call__(self, job_ids: Iterable[uuid.UUID]) -> None:
         self._started()
         self._queue.put(frozenset(job_ids))
+
+    def flush(self, timeout: float) -> bool:
+        """Wait, at most ``timeout`` seconds, until what this process queued is sent (at
+        its exit: a process that ends right after its commit would lose its events);
+        whether it was."""
+        if self._pid != os.getpid():
+            return True  # nothing queued in this process
+        done = threading.Event()
+        self._queue.put(done)
+        return done.wait(timeout)
 
     def send(self, job_ids: Iterable[uuid.UUID]) -> bool:
         """Publish each id now; whether they were published."""
@@ -199,7 +242,7 @@ class Publisher(_Daemon):
                 self._client = _redis(self.url, "publish")
             pipe = self._client.pipeline(transaction=False)
             for job_id in job_ids:
-                pipe.publish(CHANNEL, str(job_id))
+                pipe.publish(self.channel, str(job_id))
             pipe.execute()
             return True
         except Exception as exc:
@@ -209,25 +252,36 @@ class Publisher(_Daemon):
 
     def _run(self) -> None:
         while True:
-            ids = set(self._queue.get())
+            ids: set[uuid.UUID] = set()
+            flushed: list[threading.Event] = []
+            item = self._queue.get()
             while True:  # what queued up meanwhile goes in the same round trip
+                if isinstance(item, threading.Event):
+                    flushed.append(item)
+                else:
+                    ids |= item
                 try:
-                    ids |= self._queue.get_nowait()
+                    item = self._queue.get_nowait()
                 except queue.Empty:
                     break
-            self.send(ids)
+            if ids:
+                self.send(ids)
+            for done in flushed:
+                done.set()
 
 
 class Listener(_Daemon):
-    """This process's one subscription to :data:`CHANNEL`: a thread that rings
+    """This process's one subscription to :func:`channel`: a thread that rings
     :data:`BELL` for each job a message names. A lost connection is subscribed again at
     once, then every :data:`BACKOFF_S` while that fails; every watcher is woken then."""
 
     name = "meshrag-events-listen"
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, clock: Callable[[], float] = time.monotonic) -> None:
         super().__init__()
         self.url = url
+        self.channel = channel(url)
+        self.clock = clock
         self._warn = _Warnings()
         self._forked()
 
@@ -249,7 +303,7 @@ class Listener(_Daemon):
             pubsub = None
             try:
                 pubsub = _redis(self.url, "listen").pubsub()
-                pubsub.subscribe(CHANNEL)
+                pubsub.subscribe(self.channel)
                 while True:  # the subscribe's own reply: from here on, nothing is missed
                     reply = pubsub.get_message(timeout=REDIS_TIMEOUT_S)
                     if reply is None:
@@ -260,10 +314,7 @@ class Listener(_Daemon):
                 self._tried.set()
                 failures = 0
                 BELL.ring_all()  # changes while unsubscribed were not heard: look again
-                while True:
-                    message = pubsub.get_message(timeout=HEALTH_CHECK_S)
-                    if message is not None and message["type"] == "message":
-                        BELL.ring(_job_ids([message["data"]]))
+                self.listen(pubsub)
             except Exception as exc:
                 self._subscribed.clear()
                 self._tried.set()
@@ -280,6 +331,25 @@ class Listener(_Daemon):
             if failures > 1:
                 time.sleep(BACKOFF_S)
 
+    def listen(self, pubsub: Any) -> None:
+        """Ring :data:`BELL` for each message until the connection fails (raises). An
+        idle connection is pinged every HEALTH_CHECK_S (redis-py sends the PING, and
+        counts the PONGs still owed); one whose PONG is owed for 2 × HEALTH_CHECK_S is
+        taken for dead (a half-open connection: a NAT that forgot it, a failover without
+        a reset), not listened to for the quarter of an hour TCP takes to say so."""
+        owed_since: float | None = None
+        while True:
+            message = pubsub.get_message(timeout=HEALTH_CHECK_S / 2)
+            if message is not None and message["type"] == "message":
+                BELL.ring(_job_ids([message["data"]]))
+            now = self.clock()
+            if getattr(pubsub, "health_check_response_counter", 0) <= 0:
+                owed_since = None
+            elif owed_since is None:
+                owed_since = now
+            elif now - owed_since > 2 * HEALTH_CHECK_S:
+                raise ConnectionError(f"Redis did not answer a ping for {now - owed_since:.0f} s")
+
 
 def _job_ids(data: Iterable[Any]) -> list[uuid.UUID]:
     """The job ids in messages' data; anything else on the channel is ignored."""
@@ -288,7 +358,7 @@ def _job_ids(data: Iterable[Any]) -> list[uuid.UUID]:
         try:
             out.append(uuid.UUID(item.decode() if isinstance(item, bytes) else str(item)))
         except (ValueError, UnicodeDecodeError, AttributeError):
-            log.debug("ignored a message on %s: %r", CHANNEL, item)
+            log.debug("ignored a job events message: %r", item)
     return out
 
 
@@ -325,6 +395,17 @@ def _after_fork() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork)
+
+
+def flush(timeout: float = 0.5) -> None:
+    """Send what this process's publishers queued, waiting at most ``timeout`` seconds in
+    all (called at exit, and by Celery when a worker process shuts down)."""
+    deadline = time.monotonic() + timeout
+    for pub in list(_PUBLISHERS.values()):
+        pub.flush(max(0.0, deadline - time.monotonic()))
+
+
+atexit.register(flush)
 
 
 def install(db: Any, broker_url: str | None) -> None:
@@ -373,8 +454,8 @@ def watch(
 
     TimeoutError when ``timeout`` passes before the job finishes. A database that stops
     answering meanwhile (``read`` raises Unavailable: a restart, a failover) is asked
-    again, at most every 0.5 s, until ``timeout``: the job runs on. Unavailable if it is
-    still away then."""
+    again every ``poll`` seconds (at least 0.5) until ``timeout``: the job runs on.
+    Unavailable if it is still away then."""
     deadline = time.monotonic() + timeout
     last: JobStatus | None = None
     while True:
@@ -386,7 +467,7 @@ def watch(
                     f"could not read job {job_id}'s status for {timeout:g} s: {exc.message}",
                     job_id=job_id,
                 ) from exc
-            time.sleep(max(poll, 0.5))
+            time.sleep(min(max(poll, 0.5), max(0.0, deadline - time.monotonic())))
             continue
         if _news(st, last):
             yield st

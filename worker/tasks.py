@@ -14,7 +14,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from celery import chord
-from celery.signals import after_setup_logger, worker_process_init
+from celery.signals import after_setup_logger, worker_process_init, worker_process_shutdown
 
 from schemas.errors import ErrorCode, ErrorInfo, MeshragError
 from schemas.jobs import JobState
@@ -81,6 +81,15 @@ def _job_logs(logger: logging.Logger | None = None, **_: Any) -> None:
     configure()
     if logger is not None:
         json_everywhere(logger)
+
+
+@worker_process_shutdown.connect
+def _send_queued_events(**_: Any) -> None:
+    """A worker process that stops (recycled, shut down) right after a task's last commit
+    sends that commit's job events first."""
+    from worker import events
+
+    events.flush()
 
 
 @worker_process_init.connect

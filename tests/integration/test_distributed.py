@@ -335,12 +335,12 @@ def test_job_events_reach_a_watcher_in_another_process(dclient: Client, chair_pl
 
     import redis
 
-    from worker.events import CHANNEL
+    from worker.events import channel, redis_url
 
-    raw = redis.Redis.from_url(str(dclient.settings.broker_url)).pubsub(
-        ignore_subscribe_messages=True
-    )
-    raw.subscribe(CHANNEL)
+    url = redis_url(dclient.settings.broker_url)
+    assert url is not None
+    raw = redis.Redis.from_url(url).pubsub(ignore_subscribe_messages=True)
+    raw.subscribe(channel(url))
     prompt = dclient.upload_prompt(chair_ply)
     t0 = time.monotonic()
     job = dclient.submit(GenerateRequest(prompt=prompt, seed=21))
@@ -356,6 +356,54 @@ def test_job_events_reach_a_watcher_in_another_process(dclient: Client, chair_pl
         named += message is not None and message["data"] == str(job).encode()
     raw.close()
     assert named >= 5  # submit, then plan's, generate's and finalize's commits
+
+
+def test_a_process_that_exits_right_after_its_commit_still_publishes(
+    dclient: Client, cluster: Cluster
+) -> None:
+    """`meshrag cancel` (or any script) commits and exits at once: its event is sent at
+    exit, not lost with the process's publishing thread."""
+    import subprocess
+    import sys
+    import time
+
+    import redis
+
+    from worker.events import channel, redis_url
+
+    url = redis_url(dclient.settings.broker_url)
+    assert url is not None
+    raw = redis.Redis.from_url(url).pubsub(ignore_subscribe_messages=True)
+    raw.subscribe(channel(url))
+    names = []
+    for _ in range(3):
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "from storage import repo\n"
+                "from worker.client import Client\n"
+                "c = Client()\n"
+                "with c.rt.db.session() as s:\n"
+                "    job, _ = repo.create_job(s, request={}, request_hash='h', asset_id=None,"
+                " idempotency_key=None, priority=0)\n"
+                "    jid = job.id\n"
+                "    repo.cancel_job(s, jid)\n"
+                "print(jid)\n",
+            ],
+            env=cluster.env,
+            capture_output=True,
+            text=True,
+        )
+        assert out.returncode == 0, out.stderr
+        names.append(out.stdout.strip().encode())
+    heard, until = [], time.monotonic() + 1.0
+    while time.monotonic() < until:
+        message = raw.get_message(timeout=0.2)
+        if message is not None:
+            heard.append(message["data"])
+    raw.close()
+    assert set(names) <= set(heard)
 
 
 def test_a_watcher_hears_events_again_after_its_subscription_is_cut(

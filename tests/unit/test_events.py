@@ -249,12 +249,86 @@ def test_watching_with_a_silent_broker_polls_and_a_finished_job_needs_no_broker(
     assert time.monotonic() - t0 < 1.0 + 4 * events.REDIS_TIMEOUT_S  # it did not hang
 
 
-def test_which_brokers_carry_events() -> None:
-    assert events.redis_url("redis://localhost:6379/0") == "redis://localhost:6379/0"
-    assert events.redis_url("rediss://h:6380/1") == "rediss://h:6380/1"
-    assert events.redis_url("redis+socket:///run/redis.sock") == "unix:///run/redis.sock"
+def test_which_brokers_carry_events_and_on_which_channel() -> None:
+    url = events.redis_url
+    assert url("redis://localhost:6379/0") == "redis://localhost:6379/0"
+    assert url("rediss://h:6380/1?ssl_cert_reqs=CERT_REQUIRED") == (
+        "rediss://h:6380/1?ssl_cert_reqs=required"  # Celery's spelling, then redis-py's
+    )
+    assert url("redis+socket:///run/redis.sock") == "unix:///run/redis.sock"
+    assert url("redis+socket:///run/redis.sock?virtual_host=3") == (
+        "unix:///run/redis.sock?db=3"  # kombu's database of a socket broker
+    )
     for other in (None, "", "memory://", "amqp://guest@localhost//", "sentinel://h:26379"):
-        assert events.redis_url(other) is None
+        assert url(other) is None
+    # deployments on one Redis server, different databases: different channels
+    assert events.channel("redis://h:6379/0") == "meshrag:jobs:0"
+    assert events.channel("redis://h:6379") == "meshrag:jobs:0"
+    assert events.channel("rediss://h:6380/12") == "meshrag:jobs:12"
+    assert events.channel("unix:///run/redis.sock?db=3") == "meshrag:jobs:3"
+    assert events.channel("redis://h/1?db=4") == "meshrag:jobs:4"
+
+
+class FakePubSub:
+    """A subscription whose messages and owed PONGs the test sets."""
+
+    def __init__(self, messages: list[dict[str, object] | None], owed: list[int]) -> None:
+        self.messages, self.owed = messages, owed
+        self.health_check_response_counter = 0
+
+    def get_message(self, timeout: float) -> dict[str, object] | None:
+        self.health_check_response_counter = self.owed.pop(0) if self.owed else 1
+        if not self.messages:
+            raise EOFError("the test is over")
+        return self.messages.pop(0)
+
+
+def test_a_listener_rings_for_its_messages_and_drops_a_connection_that_stopped_answering() -> None:
+    now = [0.0]
+
+    def tick() -> float:
+        now[0] += events.HEALTH_CHECK_S / 2  # each get_message waits its whole timeout
+        return now[0]
+
+    listener = events.Listener("redis://127.0.0.1:1/0", clock=tick)
+    job = uuid.uuid4()
+    with events.BELL.listen(job) as rung:
+        # a PONG owed, then paid: alive; its message rings the job's watcher
+        pubsub = FakePubSub([{"type": "message", "data": str(job).encode()}, None, None], [1, 0])
+        with pytest.raises(EOFError):
+            listener.listen(pubsub)
+        assert rung.is_set()
+    # a PONG owed for ever: dead after 2 × HEALTH_CHECK_S, not after TCP's quarter hour
+    pubsub = FakePubSub([None] * 100, [])
+    with pytest.raises(ConnectionError, match="did not answer a ping"):
+        listener.listen(pubsub)
+    assert len(pubsub.messages) > 90  # found within a few checks
+
+
+def test_a_publisher_sends_what_was_queued_before_a_flush() -> None:
+    pub = events.Publisher("redis://127.0.0.1:1/0")
+    sent: list[set[uuid.UUID]] = []
+    pub.send = lambda ids: sent.append(set(ids)) or True  # type: ignore[method-assign]
+    jobs = [uuid.uuid4() for _ in range(3)]
+    for job in jobs:
+        pub([job])
+    assert pub.flush(5.0)
+    assert set().union(*sent) == set(jobs)
+    assert events.Publisher("redis://127.0.0.1:1/0").flush(0.0)  # nothing queued: at once
+
+
+def test_watch_keeps_its_deadline_while_the_database_is_away() -> None:
+    from schemas.errors import Unavailable
+
+    job = uuid.uuid4()
+
+    def away() -> JobStatus:
+        raise Unavailable("the database did not answer")
+
+    t0 = time.monotonic()
+    with pytest.raises(Unavailable, match=r"for 0\.2 s"):
+        list(events.watch(job, away, time.sleep, timeout=0.2, poll=5.0))
+    assert time.monotonic() - t0 < 1.5
 
 
 def test_many_clients_share_one_publisher_thread(tmp_path: Path) -> None:
@@ -274,3 +348,22 @@ def test_many_clients_share_one_publisher_thread(tmp_path: Path) -> None:
         client.rt.db.dispose()
     after = [t.name for t in threading.enumerate()].count("meshrag-events-publish")
     assert after == before + 1
+
+
+def test_a_client_per_request_frees_its_database(tmp_path: Path) -> None:
+    """Nothing keeps a dropped Client's Database (its engine, its pooled connections)
+    alive: a web app that makes a Client per request must not run out of connections."""
+    import gc
+    import weakref
+
+    from storage.db import Database as Db
+
+    refs: list[weakref.ref[Db]] = []
+    for _ in range(30):
+        client = Client(Settings.from_env({"MESHRAG_HOME": str(tmp_path / "home")}))
+        with client.rt.db.session() as s:
+            _new_job(s)
+        refs.append(weakref.ref(client.rt.db))
+        del client, s
+    gc.collect()
+    assert [r for r in refs if r() is not None] == []
