@@ -10,12 +10,16 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
+from sqlalchemy import text
 from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from schemas.blobs import BlobRef
 from schemas.errors import (
@@ -92,8 +96,10 @@ def _broker_away_errors() -> tuple[type[BaseException], ...]:
 def database_away(exc: BaseException) -> bool:
     """Whether a SQLAlchemy error means the database did not answer (down, unreachable,
     busy), which passes, rather than a schema or permission problem, which does not.
-    PostgreSQL's OperationalError is the former; SQLite's covers both, told by message."""
-    if isinstance(exc, InterfaceError):
+    PostgreSQL's OperationalError is the former; SQLite's covers both, told by message.
+    A pool with no connection free within its timeout (every one held by a statement the
+    database does not answer: a lock, a migration) is away too."""
+    if isinstance(exc, InterfaceError | PoolTimeout):
         return True
     if not isinstance(exc, OperationalError):
         return False
@@ -153,7 +159,7 @@ def _answers(method: F) -> F:
     def call(*args: Any, **kwargs: Any) -> Any:
         try:
             return method(*args, **kwargs)
-        except (OperationalError, InterfaceError) as exc:
+        except (OperationalError, InterfaceError, PoolTimeout) as exc:
             away = database_unavailable(exc) or database_refused(exc)
             if away is None:
                 raise
@@ -168,6 +174,7 @@ class Client:
     def __init__(self, settings: Settings | None = None) -> None:
         self.rt = Runtime(settings or Settings.from_env())
         self._celery: Any = None
+        self._celery_lock = threading.Lock()  # a web server's threads share one Client
         # (blob key, format) this client parsed and validated at upload: no need to re-read
         self._validated: set[tuple[str, str]] = set()
 
@@ -506,6 +513,10 @@ class Client:
         """This client's Celery app, made once. A broker URL whose scheme is no transport
         (``redsi://``) or an unusable MESHRAG_VISIBILITY_TIMEOUT_S is a ConfigError here,
         before a job exists."""
+        with self._celery_lock:
+            return self._make_app()
+
+    def _make_app(self) -> Any:
         if self._celery is None:
             from kombu.transport import resolve_transport
 
@@ -605,8 +616,16 @@ class Client:
 
     @_answers
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
-        jid = parse_id(job_id, "job")
+        return self._status(parse_id(job_id, "job"))
+
+    @_answers
+    def _status(self, jid: uuid.UUID, within_s: float | None = None) -> JobStatus:
+        """The job's status; with ``within_s``, on PostgreSQL, a read that waits longer
+        (a lock: a migration, an ALTER) is canceled, as Unavailable."""
         with self.rt.db.session() as s:
+            if within_s is not None and s.get_bind().dialect.name == "postgresql":
+                ms = str(max(1, round(1000 * within_s)))
+                s.execute(text("SELECT set_config('statement_timeout', :ms, true)"), {"ms": ms})
             return _job_status(repo.get_job(s, jid))
 
     @_answers
@@ -692,15 +711,21 @@ class Client:
             raise InvalidRequest(f"poll must be > 0 and timeout >= 0, got {poll} and {timeout}")
 
         def statuses() -> Iterator[JobStatus]:
+            since = time.monotonic()
+            deadline = since + timeout
+
+            def read() -> JobStatus:  # each read bounded by what is left (at least 1 s)
+                return self._status(jid, within_s=max(1.0, deadline - time.monotonic()))
+
             try:  # a finished job needs no watching (and no Redis)
-                first = self.status(jid)
+                first = read()
             except Unavailable:
                 first = None  # watch asks again until the deadline
             if first is not None and first.state.finished:
                 yield first
                 return
             with waker(jid, self.settings.broker_url) as wake:
-                yield from watch(jid, lambda: self.status(jid), wake, timeout=timeout, poll=poll)
+                yield from watch(jid, read, wake, timeout=timeout, poll=poll, since=since)
 
         return statuses()
 

@@ -446,6 +446,7 @@ def watch(
     *,
     timeout: float,
     poll: float,
+    since: float | None = None,
 ) -> Iterator[JobStatus]:
     """Job ``job_id``'s status as ``read()`` gives it: first as it stands, then at each
     change of state, stage or progress, ending with a finished one. ``wake(s)`` returns
@@ -456,7 +457,7 @@ def watch(
     answering meanwhile (``read`` raises Unavailable: a restart, a failover) is asked
     again every ``poll`` seconds (at least 0.5) until ``timeout``: the job runs on.
     Unavailable if it is still away then."""
-    deadline = time.monotonic() + timeout
+    deadline = (time.monotonic() if since is None else since) + timeout
     last: JobStatus | None = None
     while True:
         try:

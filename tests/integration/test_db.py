@@ -250,3 +250,44 @@ def test_a_database_that_does_not_exist_is_a_configuration_error_not_unavailable
     with pytest.raises(ConfigError, match="does not exist") as refused:
         Client(Settings.from_env()).history(uuid.uuid4())
     assert isinstance(refused.value, MeshragError)
+
+
+def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
+    own_pg_url: str, tmp_path: Any
+) -> None:
+    """A migration (ALTER TABLE jobs) holds the table: a web request's `wait` or
+    `events` still ends at its timeout, as TimeoutError or Unavailable (503), instead of
+    blocking until the lock goes."""
+    import threading
+
+    from schemas import Unavailable
+    from storage import repo
+    from worker.client import Client
+    from worker.config import Settings
+
+    client = Client(
+        Settings.from_env({"MESHRAG_HOME": str(tmp_path), "MESHRAG_DATABASE_URL": own_pg_url})
+    )
+    with client.rt.db.session() as s:
+        job, _ = repo.create_job(
+            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=0
+        )
+        jid = job.id
+        repo.start_stage(s, jid, "segment")
+    locker = create_engine(own_pg_url)
+    conn = locker.connect()
+    conn.execute(text("LOCK TABLE jobs IN ACCESS EXCLUSIVE MODE"))  # in its transaction
+    release = threading.Timer(20.0, conn.rollback)  # the old code waited for this
+    release.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises((TimeoutError, Unavailable)):
+            client.wait(jid, timeout=2.0, poll=0.2)
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        release.cancel()
+        conn.rollback()
+        conn.close()
+        locker.dispose()
+        client.rt.db.dispose()
+    assert client.status(jid).stage == "segment"  # and it reads again once the lock goes

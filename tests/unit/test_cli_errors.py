@@ -315,7 +315,7 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
     answers: list[object] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 2
     answers.append(done)
 
-    def status(job_id: object) -> JobStatus:
+    def status(job_id: object, within_s: float | None = None) -> JobStatus:
         answer = answers.pop(0)
         if isinstance(answer, Exception):
             raise answer
@@ -324,7 +324,7 @@ def test_wait_polls_through_a_database_blip(home: Path, monkeypatch: pytest.Monk
 
     from worker.client import _answers
 
-    monkeypatch.setattr(client, "status", _answers(status))  # as the real one is wrapped
+    monkeypatch.setattr(client, "_status", _answers(status))  # as the real one is wrapped
     assert client.wait(job, timeout=30, poll=0.01) == done
     answers[:] = [sqlalchemy.exc.OperationalError("SELECT", {}, OSError("gone"))] * 10
     with pytest.raises(Unavailable, match=r"status for 0\.6 s: the database did not answer: gone"):

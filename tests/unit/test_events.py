@@ -367,3 +367,52 @@ def test_a_client_per_request_frees_its_database(tmp_path: Path) -> None:
         del client, s
     gc.collect()
     assert [r for r in refs if r() is not None] == []
+
+
+def test_a_pool_with_no_connection_free_is_unavailable_not_a_driver_error() -> None:
+    """Every pooled connection held (by reads the database does not answer): a web
+    backend gets Unavailable (503), and watchers ask again, not SQLAlchemy's own error."""
+    import sqlalchemy.exc
+
+    from schemas.errors import Unavailable
+    from worker.client import _answers, database_away
+
+    exhausted = sqlalchemy.exc.TimeoutError("QueuePool limit of size 5 overflow 10 reached")
+    assert database_away(exhausted)
+
+    @_answers
+    def read() -> None:
+        raise exhausted
+
+    with pytest.raises(Unavailable, match="QueuePool limit"):
+        read()
+
+
+def test_threads_sharing_a_client_make_its_celery_app_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import threading
+
+    import worker.app
+
+    made: list[int] = []
+    real = worker.app.make_app
+
+    def slow_make_app(settings: object) -> object:
+        made.append(1)
+        time.sleep(0.05)  # the window in which other threads used to make their own
+        return real(settings)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(worker.app, "make_app", slow_make_app)
+    client = Client(
+        Settings.from_env(
+            {"MESHRAG_HOME": str(tmp_path / "home"), "MESHRAG_BROKER_URL": "redis://127.0.0.1:1/0"}
+        )
+    )
+    apps: list[object] = []
+    threads = [threading.Thread(target=lambda: apps.append(client._app())) for _ in range(16)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert made == [1] and len({id(a) for a in apps}) == 1
