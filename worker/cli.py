@@ -453,11 +453,14 @@ def cmd_submit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_text(state: JobState, stage: str | None, progress: float) -> str:
+    """``"segment 40%"`` while a job runs in a stage, else empty."""
+    return f"{stage} {100 * progress:.0f}%" if stage and not state.finished else ""
+
+
 def _status_line(job_id: object, state: JobState, stage: str | None, progress: float) -> str:
-    line = f"{job_id} {state.value}"
-    if stage and not state.finished:
-        line += f" {stage} {100 * progress:.0f}%"
-    return line
+    text = _stage_text(state, stage, progress)
+    return f"{job_id} {state.value}" + (f" {text}" if text else "")
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -543,7 +546,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     rows = client.jobs(asset_id=args.asset, states=args.state, limit=args.limit, before=args.before)
 
     def line(r: Any) -> str:
-        stage = "" if r.state.finished or not r.stage else f"{r.stage} {100 * r.progress:.0f}%"
+        stage = _stage_text(r.state, r.stage, r.progress)
         asset = str(r.asset_id) if r.asset_id else "-"
         return (
             f"{r.job_id!s:<36}  {r.state.value:<9} {stage:<14} {asset:<36}  "

@@ -614,9 +614,8 @@ class Client:
         assert self.settings.broker_url is not None, "embedded mode has no broker"
         return queue_depths(self.settings.broker_url, (queue,))[queue]
 
-    @_answers
     def status(self, job_id: uuid.UUID | str) -> JobStatus:
-        return self._status(parse_id(job_id, "job"))
+        return self._status(parse_id(job_id, "job"))  # _status answers Unavailable
 
     @_answers
     def _status(self, jid: uuid.UUID, within_s: float | None = None) -> JobStatus:

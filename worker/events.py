@@ -32,10 +32,11 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, TypeVar, cast
 
 from schemas.errors import Unavailable
 from schemas.jobs import JobStatus
+from worker.processes import ProcessThread
 
 log = logging.getLogger("meshrag.events")
 
@@ -168,33 +169,7 @@ class _Warnings:
             )
 
 
-class _Daemon:
-    """A thread of this process, started on first use and again in a forked child."""
-
-    name = "meshrag-events"
-
-    def __init__(self) -> None:
-        self._pid: int | None = None
-        self._start_lock = threading.Lock()
-
-    def _started(self) -> bool:
-        """Start the thread unless it runs in this process; whether it was started now."""
-        with self._start_lock:
-            if self._pid == os.getpid():
-                return False
-            self._forked()
-            threading.Thread(target=self._run, name=self.name, daemon=True).start()
-            self._pid = os.getpid()
-            return True
-
-    def _forked(self) -> None:
-        """Fresh state for a new thread (the parent's, in a forked child, is stale)."""
-
-    def _run(self) -> None:
-        raise NotImplementedError
-
-
-class Publisher(_Daemon):
+class Publisher(ProcessThread):
     """Publishes changed jobs' ids on :func:`channel` from a thread: the committing thread
     only queues them. Never raises; while Redis is away (a failed publish), ids are
     dropped for :data:`BACKOFF_S` and watchers wait for their next poll."""
@@ -208,25 +183,24 @@ class Publisher(_Daemon):
         self.url = url
         self.channel = channel(url)
         self.clock = clock
-        self._client: Any = None
         self._skip_until = 0.0
         self._warn = _Warnings()
-        self._forked()
 
-    def _forked(self) -> None:
+    def reset(self) -> None:
+        super().reset()
         #: ids to publish, or an Event to set once what came before it is sent (flush)
         self._queue: queue.SimpleQueue[frozenset[uuid.UUID] | threading.Event] = queue.SimpleQueue()
-        self._client = None
+        self._client: Any = None
 
     def __call__(self, job_ids: Iterable[uuid.UUID]) -> None:
-        self._started()
+        self.start()
         self._queue.put(frozenset(job_ids))
 
     def flush(self, timeout: float) -> bool:
         """Wait, at most ``timeout`` seconds, until what this process queued is sent (at
         its exit: a process that ends right after its commit would lose its events);
         whether it was."""
-        if self._pid != os.getpid():
+        if self.pid != os.getpid():
             return True  # nothing queued in this process
         done = threading.Event()
         self._queue.put(done)
@@ -270,7 +244,7 @@ class Publisher(_Daemon):
                 done.set()
 
 
-class Listener(_Daemon):
+class Listener(ProcessThread):
     """This process's one subscription to :func:`channel`: a thread that rings
     :data:`BELL` for each job a message names. A lost connection is subscribed again at
     once, then every :data:`BACKOFF_S` while that fails; every watcher is woken then."""
@@ -283,9 +257,9 @@ class Listener(_Daemon):
         self.channel = channel(url)
         self.clock = clock
         self._warn = _Warnings()
-        self._forked()
 
-    def _forked(self) -> None:
+    def reset(self) -> None:
+        super().reset()
         self._subscribed = threading.Event()
         self._tried = threading.Event()  # set once the first subscribe succeeded or failed
 
@@ -293,7 +267,7 @@ class Listener(_Daemon):
         """Start listening if this process does not yet; whether it is subscribed now. The
         first call waits for the first subscribe (at most about REDIS_TIMEOUT_S), so that a
         watcher reads the job's status only once changes to it would be heard."""
-        self._started()
+        self.start()
         self._tried.wait(3 * REDIS_TIMEOUT_S)
         return self._subscribed.is_set()
 
@@ -341,7 +315,9 @@ class Listener(_Daemon):
         while True:
             message = pubsub.get_message(timeout=HEALTH_CHECK_S / 2)
             if message is not None and message["type"] == "message":
-                BELL.ring(_job_ids([message["data"]]))
+                job_id = _job_id(message["data"])
+                if job_id is not None:
+                    BELL.ring([job_id])
             now = self.clock()
             if getattr(pubsub, "health_check_response_counter", 0) <= 0:
                 owed_since = None
@@ -351,46 +327,44 @@ class Listener(_Daemon):
                 raise ConnectionError(f"Redis did not answer a ping for {now - owed_since:.0f} s")
 
 
-def _job_ids(data: Iterable[Any]) -> list[uuid.UUID]:
-    """The job ids in messages' data; anything else on the channel is ignored."""
-    out = []
-    for item in data:
-        try:
-            out.append(uuid.UUID(item.decode() if isinstance(item, bytes) else str(item)))
-        except (ValueError, UnicodeDecodeError, AttributeError):
-            log.debug("ignored a job events message: %r", item)
-    return out
+def _job_id(data: Any) -> uuid.UUID | None:
+    """The job id a message's data names; None for anything else on the channel."""
+    try:
+        return uuid.UUID(data.decode() if isinstance(data, bytes) else str(data))
+    except (ValueError, UnicodeDecodeError):
+        log.debug("ignored a job events message: %r", data)
+        return None
 
 
 #: this process's publishers and listeners, one of each per Redis URL (however many
 #: Clients and Databases it makes: a web app that makes a Client per request)
-_PUBLISHERS: dict[str, Publisher] = {}
-_LISTENERS: dict[str, Listener] = {}
-_REGISTRY_LOCK = threading.Lock()
+_SHARED: dict[tuple[type[ProcessThread], str], ProcessThread] = {}
+_SHARED_LOCK = threading.Lock()
+T = TypeVar("T", Publisher, Listener)
+
+
+def _shared(kind: type[T], url: str) -> T:
+    with _SHARED_LOCK:
+        if (kind, url) not in _SHARED:
+            _SHARED[kind, url] = kind(url)
+        return cast(T, _SHARED[kind, url])
 
 
 def publisher(url: str) -> Publisher:
-    with _REGISTRY_LOCK:
-        if url not in _PUBLISHERS:
-            _PUBLISHERS[url] = Publisher(url)
-        return _PUBLISHERS[url]
+    return _shared(Publisher, url)
 
 
 def listener(url: str) -> Listener:
-    with _REGISTRY_LOCK:
-        if url not in _LISTENERS:
-            _LISTENERS[url] = Listener(url)
-        return _LISTENERS[url]
+    return _shared(Listener, url)
 
 
 def _after_fork() -> None:
-    """In a forked child: no watchers yet, and fresh locks (a parent's thread may have
-    held one at the fork); each daemon starts its thread again on first use."""
-    global _REGISTRY_LOCK
+    """In a forked child: no watchers yet, and a fresh lock (a parent's thread may have
+    held it at the fork). Each publisher and listener resets itself
+    (:class:`worker.processes.ProcessThread`) and starts its thread again on first use."""
+    global _SHARED_LOCK
     BELL.reset()
-    _REGISTRY_LOCK = threading.Lock()
-    for daemon in [*_PUBLISHERS.values(), *_LISTENERS.values()]:
-        daemon._start_lock = threading.Lock()
+    _SHARED_LOCK = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
@@ -401,7 +375,7 @@ def flush(timeout: float = 0.5) -> None:
     """Send what this process's publishers queued, waiting at most ``timeout`` seconds in
     all (called at exit, and by Celery when a worker process shuts down)."""
     deadline = time.monotonic() + timeout
-    for pub in list(_PUBLISHERS.values()):
+    for pub in [d for d in list(_SHARED.values()) if isinstance(d, Publisher)]:
         pub.flush(max(0.0, deadline - time.monotonic()))
 
 

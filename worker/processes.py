@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
+import weakref
 from functools import cache
 from pathlib import Path
 
@@ -97,3 +99,44 @@ def _exists(pid: int) -> bool:
     except PermissionError:  # another user's process
         return True
     return True
+
+
+class ProcessThread:
+    """One daemon thread per process (its ``_run``), started on first use (:meth:`start`).
+    A forked child (Celery's prefork pool, gunicorn ``--preload``) has none of its
+    parent's threads, and a lock its parent held at the fork stays held: each instance
+    is :meth:`reset` in the child, and its thread starts again there on first use.
+    Subclasses extend :meth:`reset` with their own state."""
+
+    name = "meshrag"
+
+    def __init__(self) -> None:
+        self.reset()
+        _THREADS.add(self)
+
+    def reset(self) -> None:
+        """A fresh state: at start, and in a forked child."""
+        self._start_lock = threading.Lock()
+        self.pid: int | None = None  # the process whose thread runs, once started
+
+    def start(self) -> None:
+        """Start the thread unless it runs in this process already."""
+        with self._start_lock:
+            if self.pid != os.getpid():
+                threading.Thread(target=self._run, name=self.name, daemon=True).start()
+                self.pid = os.getpid()
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+_THREADS: weakref.WeakSet[ProcessThread] = weakref.WeakSet()
+
+
+def _reset_after_fork() -> None:
+    for thread in list(_THREADS):
+        thread.reset()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_after_fork)

@@ -35,6 +35,7 @@ from storage.models import as_utc
 from worker import events
 from worker.config import Settings, unusable_blob_store
 from worker.pipeline.types import IntArray, PointCloud
+from worker.processes import ProcessThread
 
 log = logging.getLogger("meshrag.service")
 
@@ -384,7 +385,6 @@ def pool_key(generator: str, config: dict[str, Any]) -> str:
 
 def worker_name() -> str:
     """This process, as claims record it: ``host:pid``."""
-    import os
     import socket
 
     return f"{socket.gethostname()}:{os.getpid()}"
@@ -550,28 +550,25 @@ def _worth_waiting(rt: Runtime, s: Any) -> bool:
     return repo.planning_jobs(s, recent) > 0
 
 
-class _LeaseRenewer:
+class _LeaseRenewer(ProcessThread):
     """Renews the leases of the claims this process holds, every third of the lease, from
     one thread (a killed worker stops renewing, and its parts are taken over). One thread
     per process, started on first use and after a fork, instead of one per generator call
     (starting and joining a thread cost 1 ms per call)."""
 
-    def __init__(self) -> None:
-        self.reset()
+    name = "meshrag-lease"
 
     def reset(self) -> None:
-        """A fresh state: at start, and in a forked child (the parent's lock may have been
-        held at the fork, and its thread did not come along)."""
+        super().reset()
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.held: dict[uuid.UUID, tuple[Runtime, float]] = {}  # claim -> (rt, next due)
-        self.pid: int | None = None
 
     @contextmanager
     def hold(self, rt: Runtime, claim: uuid.UUID) -> Iterator[None]:
         """Keep ``claim``'s lease renewed while the block runs."""
+        self.start()
         with self.lock:
-            self._ensure_thread()
             self.held[claim] = (rt, time.monotonic() + rt.settings.part_lease_s / 3)
         self.wake.set()
         try:
@@ -579,13 +576,6 @@ class _LeaseRenewer:
         finally:
             with self.lock:
                 self.held.pop(claim, None)
-
-    def _ensure_thread(self) -> None:
-        import threading
-
-        if self.pid != os.getpid():  # not started yet (a forked child starts afresh)
-            threading.Thread(target=self._run, name="meshrag-lease", daemon=True).start()
-            self.pid = os.getpid()
 
     def _run(self) -> None:
         while True:
@@ -606,8 +596,6 @@ class _LeaseRenewer:
 
 
 _renewer = _LeaseRenewer()
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_renewer.reset)
 
 
 def _generate_claimed(
