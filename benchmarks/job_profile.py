@@ -68,15 +68,19 @@ def instrument(rt: Any, meter: Meter) -> None:
     dialect.do_commit = timed_commit
 
     store = rt.blobs
+    depth = [0]  # the local store's put calls its put_many: count the outer call only
     for name in ("put", "put_many", "get"):
         original = getattr(store, name)
 
         def timed(*args: Any, _original: Any = original, _name: str = name) -> Any:
+            depth[0] += 1
             t0 = time.perf_counter()
             try:
                 return _original(*args)
             finally:
-                meter.add(f"blob {_name}", time.perf_counter() - t0)
+                depth[0] -= 1
+                if depth[0] == 0:
+                    meter.add(f"blob {_name}", time.perf_counter() - t0)
 
         setattr(store, name, timed)
 
@@ -183,15 +187,23 @@ def main() -> int:
             )
             return f"{label:<10}" + "".join(cells) + f"{1000 * rest:>10.2f}"
 
+        # rest and overhead are taken per run, then the median: a median of walls minus a
+        # median of computes (from other runs) is no run's rest when compute varies by seed
+        timed_cols = [c for c in cols if c not in ("wall", "n sql", "n commit")]
+        for runs in rows.values():
+            for r in runs:
+                r["rest"] = r["wall"] - sum(r.get(c, 0.0) for c in timed_cols)
         for name, runs in rows.items():
-            med = {c: statistics.median(r.get(c, 0.0) for r in runs) for c in cols}
-            timed = sum(med[c] for c in cols if c not in ("wall", "n sql", "n commit"))
-            for c in cols:
+            med = {c: statistics.median(r.get(c, 0.0) for r in runs) for c in [*cols, "rest"]}
+            for c in [*cols, "rest"]:
                 total[c] += med[c]
-            total["rest"] += med["wall"] - timed
-            print(line(name, med, med["wall"] - timed))
+            print(line(name, med, med["rest"]))
         print(line("all", total, total["rest"]))
-        print(f"overhead (wall - compute): {1000 * (total['wall'] - total['compute']):.1f} ms")
+        overhead = statistics.median(
+            sum(rows[name][i]["wall"] - rows[name][i]["compute"] for name in rows)
+            for i in range(args.runs)
+        )
+        print(f"overhead (wall - compute), median of the jobs' sums: {1000 * overhead:.1f} ms")
         if args.statements:
             for name, counts in statements.items():
                 print(f"\n{name}: statements over {args.runs} jobs")
