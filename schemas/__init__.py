@@ -26,9 +26,17 @@ from schemas.prompts import (
     TextPrompt,
 )
 from schemas.requests import EditRequest, GenerateRequest, PartOps
-from schemas.results import AssetInfo, PartManifest, VersionDiff, VersionInfo, VersionManifest
+from schemas.results import (
+    AssetDeleted,
+    AssetInfo,
+    PartManifest,
+    VersionDiff,
+    VersionInfo,
+    VersionManifest,
+)
 
 __all__ = [
+    "AssetDeleted",
     "AssetInfo",
     "BlobRef",
     "CameraSpec",
@@ -79,6 +87,7 @@ def json_schema() -> dict[str, object]:
         VersionManifest,
         VersionDiff,
         AssetInfo,
+        AssetDeleted,
     ]
     _, defs = models_json_schema([(m, "validation") for m in models], title="meshrag wire contract")
     return defs

@@ -97,3 +97,13 @@ class AssetInfo(BaseModel):
     name: str | None
     head: int | None
     created_at: datetime
+
+
+class AssetDeleted(BaseModel):
+    """What deleting an asset removed: the asset, its versions and its jobs (their blobs
+    stay until ``meshrag gc`` finds nothing refers to them)."""
+
+    asset_id: uuid.UUID
+    name: str | None
+    versions: int
+    jobs: int

@@ -170,6 +170,18 @@ def get_version(session: Session, asset_id: uuid.UUID, number: int | None) -> As
     return version
 
 
+def _lock_asset(session: Session, asset_id: uuid.UUID) -> Asset:
+    """The asset's row, locked for this transaction (``FOR UPDATE`` on PostgreSQL; on
+    SQLite the database's write lock, :func:`write_lock`); NotFound if there is none."""
+    write_lock(session, ASSETS, asset_id)
+    asset = session.scalars(
+        select(Asset).where(Asset.id == asset_id).with_for_update()
+    ).one_or_none()
+    if asset is None:
+        raise NotFound(f"asset {asset_id} does not exist")
+    return asset
+
+
 def commit_version(
     session: Session,
     *,
@@ -194,12 +206,7 @@ def commit_version(
     gapless and unique. ``also_record``: more blobs the version refers to (recorded in the
     same INSERT as the mesh and manifest).
     """
-    write_lock(session, ASSETS, asset_id)
-    asset = session.scalars(
-        select(Asset).where(Asset.id == asset_id).with_for_update()
-    ).one_or_none()
-    if asset is None:
-        raise NotFound(f"asset {asset_id} does not exist")
+    asset = _lock_asset(session, asset_id)
     head_id = asset.head_version_id
     move_head = True
     parent_id = head_id
@@ -250,6 +257,59 @@ def commit_version(
     if moved.rowcount != 1:  # type: ignore[attr-defined]
         raise Conflict(f"asset {asset_id} head moved while version {number} was written")
     return version
+
+
+@dataclass(frozen=True)
+class DeletedAsset:
+    """What :func:`delete_asset` removed."""
+
+    name: str | None
+    versions: int
+    jobs: int
+
+
+def delete_asset(session: Session, asset_id: uuid.UUID) -> DeletedAsset:
+    """Delete the asset, its versions, its jobs and their parts, in this transaction.
+
+    Refused (:class:`Conflict`, nothing deleted) while a job of the asset is queued or
+    running: its worker would commit a version onto an asset that is gone. The asset row
+    is locked first (as :func:`commit_version` locks it), so a job submitted meanwhile
+    either is seen here or fails its insert once this commits. Blob rows and files stay:
+    ``storage.gc`` deletes what nothing refers to any more.
+    """
+    asset = _lock_asset(session, asset_id)
+    name = asset.name
+    jobs = JOBS.c
+    unfinished = session.scalars(
+        select(jobs.id)
+        .where(jobs.asset_id == asset_id, jobs.status.not_in(FINISHED))
+        .order_by(jobs.created_at)
+    ).all()
+    if unfinished:
+        shown = ", ".join(str(j) for j in unfinished[:5])
+        more = f" and {len(unfinished) - 5} more" if len(unfinished) > 5 else ""
+        raise Conflict(
+            f"asset {asset_id} has {len(unfinished)} unfinished job(s) ({shown}{more}): "
+            "cancel them or let them finish, then delete the asset"
+        )
+    version_ids = select(AssetVersion.id).where(AssetVersion.asset_id == asset_id)
+    job_ids = select(jobs.id).where(jobs.asset_id == asset_id)
+    # the rows point at each other (head → version, version → job, job → base version,
+    # version → parent): cut the links into the versions, then delete child tables first
+    session.execute(update(ASSETS).where(ASSETS.c.id == asset_id).values(head_version_id=None))
+    session.execute(
+        update(JOBS).where(jobs.base_version_id.in_(version_ids)).values(base_version_id=None)
+    )
+    session.execute(delete(Part).where(Part.job_id.in_(job_ids)))
+    versions = session.execute(delete(AssetVersion).where(AssetVersion.asset_id == asset_id))
+    deleted_jobs = session.execute(delete(JOBS).where(jobs.asset_id == asset_id))
+    session.execute(delete(ASSETS).where(ASSETS.c.id == asset_id))
+    session.expunge(asset)
+    return DeletedAsset(
+        name=name,
+        versions=int(versions.rowcount),  # type: ignore[attr-defined]
+        jobs=int(deleted_jobs.rowcount),  # type: ignore[attr-defined]
+    )
 
 
 def head_moved_message(

@@ -593,6 +593,19 @@ def cmd_revert(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_delete(args: argparse.Namespace) -> int:
+    gone = _client(Settings.from_env()).delete_asset(args.asset)
+    if args.json:
+        print(gone.model_dump_json())
+    else:
+        name = f" ({gone.name})" if gone.name is not None else ""
+        print(
+            f"deleted asset {gone.asset_id}{name}: {gone.versions} version(s), "
+            f"{gone.jobs} job(s); `meshrag gc` deletes its blobs once past its grace"
+        )
+    return 0
+
+
 def cmd_diff(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
     d = client.diff(args.asset, args.a, args.b)
@@ -1139,6 +1152,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--message", help='version message (default: "revert to N")')
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.set_defaults(func=cmd_revert)
+
+    p = sub.add_parser(
+        "delete",
+        help="delete an asset, its versions and its jobs (refused while a job of it runs)",
+    )
+    p.add_argument("asset")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.set_defaults(func=cmd_delete)
 
     p = sub.add_parser("export", help="write a version as GLB, OBJ or PLY")
     p.add_argument("asset")

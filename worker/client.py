@@ -40,7 +40,7 @@ from schemas.prompts import (
     TextPrompt,
 )
 from schemas.requests import EditRequest, GenerateRequest, PartOps
-from schemas.results import AssetInfo, VersionDiff, VersionInfo, VersionManifest
+from schemas.results import AssetDeleted, AssetInfo, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import BlobStoreUnavailable
 from storage.gc import Collected, collect
@@ -456,10 +456,20 @@ class Client:
         try:
             return self._insert_job(request, base_id)
         except IntegrityError:
+            self._asset_still_there(request.asset_id)
             if request.idempotency_key is None:
                 raise
             # a concurrent submit with the same key won the insert: that job is this one
             return self._insert_job(request, base_id)
+
+    def _asset_still_there(self, asset_id: uuid.UUID | None) -> None:
+        """After an insert broke a constraint: NotFound when the request's asset was
+        deleted since it was checked (the job's reference to it failed)."""
+        if asset_id is None:
+            return
+        with self.rt.db.session() as s:
+            if s.get(Asset, asset_id) is None:
+                raise NotFound(f"asset {asset_id} does not exist (it was deleted meanwhile)")
 
     def _insert_job(
         self, request: GenerateRequest | EditRequest, base_id: uuid.UUID | None = None
@@ -745,6 +755,18 @@ class Client:
             a: Asset = repo.get_asset(s, aid)
             head = s.get(AssetVersion, a.head_version_id) if a.head_version_id else None
             return _asset_info(a, head.number if head else None)
+
+    @_answers
+    def delete_asset(self, asset_id: uuid.UUID | str) -> AssetDeleted:
+        """Delete an asset for good: the asset, its versions, its jobs and their parts,
+        in one transaction. Refused (:class:`~schemas.errors.Conflict`, nothing deleted)
+        while one of its jobs is queued or running: cancel it, or let it finish, first.
+        Its blobs stay until :meth:`collect_garbage` (``meshrag gc``) finds nothing else
+        refers to them (another asset holding the same bytes keeps them)."""
+        aid = parse_id(asset_id, "asset")
+        with self.rt.db.session() as s:
+            gone = repo.delete_asset(s, aid)
+        return AssetDeleted(asset_id=aid, name=gone.name, versions=gone.versions, jobs=gone.jobs)
 
     @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:

@@ -291,3 +291,61 @@ def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
         locker.dispose()
         client.rt.db.dispose()
     assert client.status(jid).stage == "segment"  # and it reads again once the lock goes
+
+
+def test_an_asset_is_deleted_on_postgres_and_a_submit_racing_the_delete_is_not_found(
+    own_pg_url: str, tmp_path: Any, chair_ply: Any
+) -> None:
+    """The rows point at each other (head → version → job → base version, version →
+    parent): all go in one transaction. A job submitted onto the asset while the delete
+    holds its row waits for it, then is refused as NotFound (not a constraint error), and
+    nothing of it is left."""
+    import threading
+
+    from sqlalchemy import func, select
+
+    from schemas import EditRequest, GenerateRequest, JobState, NotFound, PartOps
+    from storage import repo
+    from storage.models import Asset, AssetVersion, Job, Part
+    from worker.client import Client
+    from worker.config import Settings
+
+    client = Client(
+        Settings.from_env({"MESHRAG_HOME": str(tmp_path), "MESHRAG_DATABASE_URL": own_pg_url})
+    )
+    try:
+        prompt = client.upload_prompt(chair_ply)
+        first = client.wait(client.submit(GenerateRequest(prompt=prompt)), 120)
+        assert first.state is JobState.succeeded and first.result is not None, first.error
+        asset = first.result.asset_id
+        part = client.manifest(asset, 1).parts[0].part_id
+        edit = client.wait(
+            client.submit(EditRequest(asset_id=asset, guidance=PartOps(remove=[part]))), 120
+        )
+        assert edit.state is JobState.succeeded, edit.error
+        client.revert(asset, 1)
+
+        outcome: list[BaseException | None] = []
+
+        def submit() -> None:
+            try:
+                client.submit(GenerateRequest(prompt=prompt, asset_id=asset, seed=2))
+                outcome.append(None)
+            except BaseException as exc:
+                outcome.append(exc)
+
+        racer = threading.Thread(target=submit)
+        with client.rt.db.session() as s:
+            gone = repo.delete_asset(s, asset)
+            racer.start()
+            time.sleep(1.0)
+            assert racer.is_alive(), f"the submit did not wait for the delete: {outcome}"
+        racer.join(30)
+        assert (gone.versions, gone.jobs) == (3, 2)
+        assert len(outcome) == 1 and isinstance(outcome[0], NotFound), outcome
+        assert "deleted meanwhile" in str(outcome[0])
+        with client.rt.db.session() as s:
+            for model in (Asset, AssetVersion, Job, Part):
+                assert s.scalar(select(func.count()).select_from(model)) == 0, model
+    finally:
+        client.rt.db.dispose()

@@ -1,4 +1,5 @@
-"""Reading GLBs back in tests: each mesh node's vertices in the world frame."""
+"""Scenes for tests: a two-box mesh file to import, and reading GLBs back (each mesh node's
+vertices in the world frame)."""
 
 from __future__ import annotations
 
@@ -19,3 +20,12 @@ def world_vertices(scene: trimesh.Scene | bytes) -> dict[str, NDArray[np.float64
         pose, geometry = scene.graph[node]
         out[node] = trimesh.transform_points(scene.geometry[geometry].vertices, pose)
     return out
+
+
+def two_boxes_obj() -> bytes:
+    """An OBJ of two separate boxes (two connected components: two parts on import)."""
+    a = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    b = trimesh.creation.box(extents=[0.5, 2.0, 0.5])
+    b.apply_translation([3.0, 0.0, 0.0])
+    data = trimesh.util.concatenate([a, b]).export(file_type="obj")
+    return data.encode() if isinstance(data, str) else data

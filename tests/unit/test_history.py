@@ -17,7 +17,7 @@ from schemas import BlobRef, InvalidPrompt, InvalidRequest, NotFound, VersionMan
 from storage import repo
 from storage.blobs import put_many
 from storage.models import Asset, AssetVersion
-from tests.unit.scenes import world_vertices
+from tests.unit.scenes import two_boxes_obj, world_vertices
 from worker import cli, history
 from worker.client import Client
 from worker.config import Settings
@@ -53,14 +53,6 @@ def _three_nodes() -> tuple[bytes, list[trimesh.Trimesh], list[np.ndarray]]:
     for i, (m, pose) in enumerate(zip(meshes, poses, strict=True)):
         scene.add_geometry(m, node_name=f"n{i}", geom_name=f"g{i}", transform=pose)
     return scene.export(file_type="glb"), meshes, poses
-
-
-def _two_boxes_obj() -> bytes:
-    a = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
-    b = trimesh.creation.box(extents=[0.5, 2.0, 0.5])
-    b.apply_translation([3.0, 0.0, 0.0])
-    data = trimesh.util.concatenate([a, b]).export(file_type="obj")
-    return data.encode() if isinstance(data, str) else data
 
 
 def _assets(client: Client) -> int:
@@ -138,7 +130,7 @@ def test_obj_of_two_disjoint_boxes_imports_as_two_parts_by_components(
     client: Client, tmp_path: Path
 ) -> None:
     path = tmp_path / "boxes.obj"
-    path.write_bytes(_two_boxes_obj())
+    path.write_bytes(two_boxes_obj())
     info = client.import_mesh(path)
     assert info.parts == 2 and info.faces == 24
     assert client.asset(info.asset_id).name == "boxes"
@@ -177,7 +169,7 @@ def test_tiny_components_merge_into_their_nearest_part() -> None:
 
 def test_split_parts_reads_a_path_and_refuses_an_empty_mesh(tmp_path: Path) -> None:
     path = tmp_path / "boxes.obj"
-    path.write_bytes(_two_boxes_obj())
+    path.write_bytes(two_boxes_obj())
     parts = split_parts(path)
     assert len(parts) == 2 and all(t.shape == (4, 4) for _, t in parts)
     empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
@@ -228,7 +220,7 @@ def test_a_directory_a_missing_file_and_a_too_big_file_are_refused(
     with pytest.raises(InvalidPrompt, match="does not exist"):
         client.import_mesh(tmp_path / "nope.glb")
     big = tmp_path / "boxes.obj"
-    big.write_bytes(_two_boxes_obj())
+    big.write_bytes(two_boxes_obj())
     with pytest.raises(InvalidPrompt, match="the limit is 100"):
         client.import_mesh(big)
     with pytest.raises(InvalidPrompt, match="the limit is 100"):
@@ -244,7 +236,7 @@ def test_a_failed_commit_leaves_no_asset(client: Client, monkeypatch: pytest.Mon
 
     monkeypatch.setattr(repo, "commit_version", broken)
     with pytest.raises(RuntimeError, match="disk full"):
-        client.import_mesh(_two_boxes_obj(), filename="boxes.obj")
+        client.import_mesh(two_boxes_obj(), filename="boxes.obj")
     assert (_assets(client), _versions(client)) == (0, 0)
 
 
@@ -316,7 +308,7 @@ def test_parts_without_ids_are_matched_by_mesh_blob(client: Client) -> None:
 
 
 def test_revert_with_a_message_and_of_a_missing_version(client: Client, tmp_path: Path) -> None:
-    info = client.import_mesh(_two_boxes_obj(), filename="boxes.obj")
+    info = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
     r = client.revert(info.asset_id, 1, message="back to the import")
     assert (r.number, r.parent, r.message) == (2, 1, "back to the import")
     a = client.export(info.asset_id, tmp_path / "v1.obj", version=1).read_bytes()
@@ -328,7 +320,7 @@ def test_revert_with_a_message_and_of_a_missing_version(client: Client, tmp_path
 
 
 def test_history_lists_every_field_in_version_order(client: Client) -> None:
-    info = client.import_mesh(_two_boxes_obj(), filename="boxes.obj")
+    info = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
     client.revert(info.asset_id, 1)
     client.revert(info.asset_id, 2, message="again")
     rows = client.history(info.asset_id)
@@ -400,7 +392,7 @@ def test_cli_refuses_a_bad_file_and_a_missing_version(
     code, _, err = _cli(capsys, "import", str(bad))
     assert code == 2 and "invalid_prompt" in err and "junk.glb" in err
     boxes = tmp_path / "boxes.obj"
-    boxes.write_bytes(_two_boxes_obj())
+    boxes.write_bytes(two_boxes_obj())
     code, out, _ = _cli(capsys, "import", str(boxes))
     assert code == 0 and "version 1" in out and "2 parts" in out
     asset = out.split("asset ")[1].split()[0]
@@ -436,7 +428,7 @@ def test_component_labels_agree_with_scipy(seed: int) -> None:
 def test_names_and_messages_a_database_column_cannot_hold_are_refused(client: Client) -> None:
     """As the request models refuse them (the same rules): on PostgreSQL a 300-character
     name or a NUL was a raw DataError (a traceback, a 500); on SQLite it was stored."""
-    data = _two_boxes_obj()
+    data = two_boxes_obj()
     refused = [
         ({"name": "x" * 201}, "the asset name 'x.*at most 200 characters"),
         ({"name": ""}, "the asset name '': .*at least 1 character"),
@@ -458,7 +450,7 @@ def test_history_reads_its_blobs_in_one_query_however_many_versions(client: Clie
     """Two SELECTs per version made a 250-version history take 0.2–0.9 s under load."""
     from sqlalchemy import event
 
-    info = client.import_mesh(_two_boxes_obj(), filename="boxes.obj")
+    info = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
     statements: list[str] = []
 
     @event.listens_for(client.rt.db.engine, "before_cursor_execute")
