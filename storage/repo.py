@@ -147,26 +147,35 @@ def get_asset(session: Session, asset_id: uuid.UUID) -> Asset:
 
 
 def versions(session: Session, asset_id: uuid.UUID) -> Sequence[AssetVersion]:
-    get_asset(session, asset_id)
-    return session.scalars(
+    """The asset's versions by number. Read before the asset is looked up: an asset
+    deleted in between is NotFound, not an empty history."""
+    rows = session.scalars(
         select(AssetVersion).where(AssetVersion.asset_id == asset_id).order_by(AssetVersion.number)
     ).all()
+    get_asset(session, asset_id)
+    return rows
 
 
 def get_version(session: Session, asset_id: uuid.UUID, number: int | None) -> AssetVersion:
-    """Version ``number`` of the asset, or its head when ``number`` is None."""
-    asset = get_asset(session, asset_id)
+    """Version ``number`` of the asset, or its head when ``number`` is None. One SELECT
+    finds it, the asset looked up only when it finds none (so a delete in between is
+    NotFound for the asset, never a head that is not there)."""
     if number is None:
-        if asset.head_version_id is None:
-            raise NotFound(f"asset {asset_id} has no versions yet")
-        head = session.get(AssetVersion, asset.head_version_id)
-        assert head is not None
-        return head
-    version = session.scalars(
-        select(AssetVersion).where(AssetVersion.asset_id == asset_id, AssetVersion.number == number)
-    ).one_or_none()
+        where = and_(Asset.id == asset_id, Asset.head_version_id == AssetVersion.id)
+        version = session.scalars(select(AssetVersion).join(Asset, where)).one_or_none()
+    else:
+        version = session.scalars(
+            select(AssetVersion).where(
+                AssetVersion.asset_id == asset_id, AssetVersion.number == number
+            )
+        ).one_or_none()
     if version is None:
-        raise NotFound(f"asset {asset_id} has no version {number}")
+        get_asset(session, asset_id)
+        raise NotFound(
+            f"asset {asset_id} has no versions yet"
+            if number is None
+            else f"asset {asset_id} has no version {number}"
+        )
     return version
 
 
@@ -274,23 +283,30 @@ def delete_asset(session: Session, asset_id: uuid.UUID) -> DeletedAsset:
     Refused (:class:`Conflict`, nothing deleted) while a job of the asset is queued or
     running: its worker would commit a version onto an asset that is gone. The asset row
     is locked first (as :func:`commit_version` locks it), so a job submitted meanwhile
-    either is seen here or fails its insert once this commits. Blob rows and files stay:
-    ``storage.gc`` deletes what nothing refers to any more.
+    either is seen here or fails its insert once this commits; then its jobs' rows, so a
+    job revived meanwhile is seen queued here or finds itself gone. A failed job kept for
+    a retry (the broker was away at its submit) goes with the asset. Blob rows and files
+    stay: ``storage.gc`` deletes what nothing refers to any more.
     """
     asset = _lock_asset(session, asset_id)
     name = asset.name
     jobs = JOBS.c
-    unfinished = session.scalars(
-        select(jobs.id)
-        .where(jobs.asset_id == asset_id, jobs.status.not_in(FINISHED))
+    # every job row locked, not only the unfinished: a failed job a retry is reviving
+    # (revive_undispatched) is either queued when this reads it, or waits and is gone
+    rows = session.execute(
+        select(jobs.id, jobs.status)
+        .where(jobs.asset_id == asset_id)
         .order_by(jobs.created_at)
+        .with_for_update()
     ).all()
+    unfinished = [job_id for job_id, status in rows if status not in FINISHED]
     if unfinished:
         shown = ", ".join(str(j) for j in unfinished[:5])
         more = f" and {len(unfinished) - 5} more" if len(unfinished) > 5 else ""
         raise Conflict(
             f"asset {asset_id} has {len(unfinished)} unfinished job(s) ({shown}{more}): "
-            "cancel them or let them finish, then delete the asset"
+            "cancel them (one whose worker is gone ends at `meshrag reap`) or let them "
+            "finish, then delete the asset"
         )
     version_ids = select(AssetVersion.id).where(AssetVersion.asset_id == asset_id)
     job_ids = select(jobs.id).where(jobs.asset_id == asset_id)
@@ -1051,6 +1067,21 @@ def _page_after(
     )
 
 
+def _with_head() -> Select[Asset, int]:
+    """Assets, each with its head version's number (None: no version yet), in one SELECT."""
+    head = aliased(AssetVersion)
+    return select(Asset, head.number).outerjoin(head, head.id == Asset.head_version_id)
+
+
+def asset_with_head(session: Session, asset_id: uuid.UUID) -> tuple[Asset, int | None]:
+    """The asset and its head version's number, read together (a delete cannot come
+    between them); NotFound for an unknown asset."""
+    row = session.execute(_with_head().where(Asset.id == asset_id)).one_or_none()
+    if row is None:
+        raise NotFound(f"asset {asset_id} does not exist")
+    return row[0], row[1]
+
+
 def assets_page(
     session: Session,
     *,
@@ -1059,10 +1090,8 @@ def assets_page(
     before: uuid.UUID | None = None,
 ) -> Select[Asset, int]:
     """The statement of :func:`list_assets`."""
-    head = aliased(AssetVersion)
     stmt = (
-        select(Asset, head.number)
-        .outerjoin(head, head.id == Asset.head_version_id)
+        _with_head()
         .where(_page_after(session, Asset, before, "asset"))
         .order_by(Asset.created_at.desc(), Asset.id.desc())
         .limit(limit)

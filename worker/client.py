@@ -44,7 +44,7 @@ from schemas.results import AssetDeleted, AssetInfo, VersionDiff, VersionInfo, V
 from storage import repo
 from storage.blobs import BlobStoreUnavailable
 from storage.gc import Collected, collect
-from storage.models import Asset, AssetVersion, as_utc
+from storage.models import Asset, as_utc
 from worker.config import ConfigError, Settings
 from worker.pipeline.plugins import Registry
 from worker.service import Runtime, fail, put_blob
@@ -411,8 +411,14 @@ class Client:
 
             created = adopt_orphan(self.rt, job_id)  # this process runs it now
         elif not created:  # a retry of a submit that could not enqueue its job sends it now
-            with self.rt.db.session() as s:
-                created = repo.revive_undispatched(s, job_id)
+            try:
+                with self.rt.db.session() as s:
+                    created = repo.revive_undispatched(s, job_id)
+            except NotFound:
+                raise NotFound(
+                    f"job {job_id}, under idempotency key {request.idempotency_key!r}, was "
+                    "deleted with its asset before this retry could send it"
+                ) from None
         if created:
             try:
                 self._dispatch(job_id, request.priority)
@@ -752,9 +758,7 @@ class Client:
     def asset(self, asset_id: uuid.UUID | str) -> AssetInfo:
         aid = parse_id(asset_id, "asset")
         with self.rt.db.session() as s:
-            a: Asset = repo.get_asset(s, aid)
-            head = s.get(AssetVersion, a.head_version_id) if a.head_version_id else None
-            return _asset_info(a, head.number if head else None)
+            return _asset_info(*repo.asset_with_head(s, aid))
 
     @_answers
     def delete_asset(self, asset_id: uuid.UUID | str) -> AssetDeleted:

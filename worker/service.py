@@ -23,7 +23,14 @@ from typing import Any, TypeVar, cast
 import numpy as np
 
 from schemas.blobs import BlobRef
-from schemas.errors import ErrorCode, ErrorInfo, GenerationFailed, InvalidPrompt, MeshragError
+from schemas.errors import (
+    ErrorCode,
+    ErrorInfo,
+    GenerationFailed,
+    InvalidPrompt,
+    MeshragError,
+    NotFound,
+)
 from schemas.jobs import JobResult, JobState, Stage
 from schemas.prompts import ImagePrompt, PointCloudPrompt, TextPrompt
 from schemas.requests import EditRequest, GenerateRequest, PartOps
@@ -444,7 +451,10 @@ def generate_batch(
 
     claim = uuid.uuid4()
     with rt.db.session() as s:
-        job = repo.get_job(s, job_id)
+        try:
+            job = repo.get_job(s, job_id)
+        except NotFound:  # canceled, then deleted with its asset, before the batch began
+            return _skipped(batch)
         stopped = _stopped(s, job_id, job.status, job.cancel_requested, batch)
         if stopped is not None:
             return stopped
@@ -482,13 +492,18 @@ def generate_batch(
                 wait = _worth_waiting(rt, s)
 
 
+def _skipped(batch: int) -> dict[str, Any]:
+    """The batch task's result when its job finished, or no longer exists (deleted)."""
+    return {"batch": batch, "status": "skipped", "parts": []}
+
+
 def _stopped(
     s: Any, job_id: uuid.UUID, status: str, cancel_requested: bool, batch: int
 ) -> dict[str, Any] | None:
     """The batch task's result when its job finished (``skipped``) or is to stop
     (``canceled``, which this marks), else None: generate on."""
     if JobState(status).finished:
-        return {"batch": batch, "status": "skipped", "parts": []}
+        return _skipped(batch)
     if cancel_requested:
         repo.cancel_job(s, job_id)
         return {"batch": batch, "status": "canceled", "parts": []}
@@ -509,7 +524,10 @@ def _settle(
     finished or was canceled, else None; whether an open part may be taken now; the job's
     generation progress). Locks the job's row, then reads its parts
     (:func:`storage.repo.job_parts`)."""
-    state = repo.job_parts(s, job_id)
+    try:
+        state = repo.job_parts(s, job_id)
+    except NotFound:  # canceled, then deleted with its asset, while the batch ran
+        return _skipped(batch), False, 1.0
     stopped = _stopped(s, job_id, state.status, state.cancel_requested, batch)
     if stopped is not None:
         if stages:
@@ -699,9 +717,12 @@ def _generate_claimed(
                 )
                 if job == own_job:
                     after = settle(s, stages)
-                else:
+                    continue
+                try:
                     progress = repo.generation_progress(s, job)
                     repo.add_seconds(s, job, stages=stages, progress=progress)
+                except NotFound:  # canceled, then deleted with its asset, meanwhile
+                    log.info("job %s was deleted while parts of it were generated", job)
     except BaseException:
         try:
             with rt.db.session() as s:

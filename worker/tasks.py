@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 from celery import chord
 from celery.signals import after_setup_logger, worker_process_init, worker_process_shutdown
 
-from schemas.errors import ErrorCode, ErrorInfo, MeshragError
+from schemas.errors import ErrorCode, ErrorInfo, MeshragError, NotFound
 from schemas.jobs import JobState
 from worker import service
 from worker.app import TASK_FINALIZE, TASK_GENERATE, TASK_ON_ERROR, TASK_PLAN, app, task_id
@@ -276,7 +276,10 @@ def _finalize_instead(job_id: uuid.UUID, exc: BaseException | None) -> bool:
 
     rt = runtime()
     with rt.db.session() as s:
-        job = repo.get_job(s, job_id)
+        try:
+            job = repo.get_job(s, job_id)
+        except NotFound:
+            return True  # it finished, and was deleted with its asset: nothing to end
         if JobState(job.status).finished:
             return True  # a task already ended it, with its own message
         if not isinstance(exc, ChordError) or job.attempts >= rt.settings.max_attempts:

@@ -349,3 +349,60 @@ def test_an_asset_is_deleted_on_postgres_and_a_submit_racing_the_delete_is_not_f
                 assert s.scalar(select(func.count()).select_from(model)) == 0, model
     finally:
         client.rt.db.dispose()
+
+
+@pytest.mark.parametrize("first", ["delete", "revive"])
+def test_a_job_revived_while_its_asset_is_deleted_is_never_queued_and_gone(
+    own_pg_url: str, first: str
+) -> None:
+    """A failed job kept for a retry (the broker was away at its submit) is revived while
+    its asset is deleted: the delete first, the revival finds the job gone (NotFound);
+    the revival first, the delete sees the job queued and refuses (Conflict). Never a
+    queued job deleted under a retry that was told it runs."""
+    import threading
+
+    from schemas import Conflict, ErrorCode, ErrorInfo, NotFound
+    from storage import repo
+    from storage.models import Job
+
+    database = Database(own_pg_url)
+    database.migrate()
+    try:
+        with database.session() as s:
+            asset = repo.create_asset(s, "kept for a retry").id
+            job, _ = repo.create_job(
+                s, request={}, request_hash="h", asset_id=asset, idempotency_key="k", priority=0
+            )
+            jid = job.id
+            repo.fail_job(s, jid, ErrorInfo(code=ErrorCode.unavailable, message="broker away"))
+        holder, racer = (
+            (lambda s: repo.delete_asset(s, asset), lambda s: repo.revive_undispatched(s, jid))
+            if first == "delete"
+            else (lambda s: repo.revive_undispatched(s, jid), lambda s: repo.delete_asset(s, asset))
+        )
+        outcome: list[object] = []
+
+        def race() -> None:
+            try:
+                with database.session() as s:
+                    outcome.append(racer(s))
+            except Exception as exc:
+                outcome.append(exc)
+
+        thread = threading.Thread(target=race)
+        with database.session() as s:
+            assert holder(s)
+            thread.start()
+            time.sleep(1.0)
+            assert thread.is_alive(), f"the second did not wait for the first: {outcome}"
+        thread.join(30)
+        assert len(outcome) == 1
+        with database.session() as s:
+            left = s.get(Job, jid)
+            if first == "delete":
+                assert isinstance(outcome[0], NotFound) and left is None, outcome
+            else:
+                assert isinstance(outcome[0], Conflict), outcome
+                assert left is not None and left.status == "queued"
+    finally:
+        database.dispose()

@@ -393,3 +393,39 @@ def test_a_forked_child_gets_its_own_lease_renewer() -> None:
             os._exit(0 if ok else 1)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+@pytest.mark.parametrize("whose", ["other", "own"])
+def test_a_job_deleted_during_a_call_that_holds_its_parts_costs_the_others_nothing(
+    client: Client, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, whose: str
+) -> None:
+    """A call holds parts of two jobs; one (the task's own, or the other) is canceled and
+    its asset deleted before the results are written: the other job's results are
+    written all the same, and the task ends (skipped, for its own job gone)."""
+    rt = client.rt
+    x, j = planned_jobs(client, tmp_path, 2)
+    doomed, kept = (j, x) if whose == "other" else (x, j)  # the task is x's
+    with rt.db.session() as s:
+        doomed_asset = repo.get_job(s, doomed).asset_id
+    from worker.pipeline.generate import GENERATORS
+
+    generator = GENERATORS.cached("standin", {"seconds_per_call": 0.001})
+    real = generator.generate
+
+    def meanwhile(batch: list[PointCloud], seeds: list[int]) -> object:
+        assert len(batch) == 6  # both jobs' parts in this one call
+        with rt.db.session() as s:  # its own worker marks it canceled (as _stopped does)
+            repo.request_cancel(s, doomed)
+            repo.cancel_job(s, doomed)
+        client.delete_asset(doomed_asset)
+        return real(batch, seeds)
+
+    monkeypatch.setattr(generator, "generate", meanwhile)
+    result = service.generate_batch(rt, x, 0, fill=True)
+    assert result["status"] == ("done" if x == kept else "skipped"), result
+    assert client.status(kept).state is JobState.running
+    with rt.db.session() as s:
+        assert [p.status for p in repo.parts_of(s, kept)] == ["done"] * 3
+        assert repo.parts_of(s, doomed) == []
+    assert service.finalize(rt, kept) is not None
+    assert client.status(kept).state is JobState.succeeded

@@ -118,7 +118,7 @@ def test_an_asset_with_a_job_that_may_still_run_is_not_deleted(client: Client) -
     job, _ = client._insert_job(
         EditRequest(asset_id=v1.asset_id, guidance=PartOps(remove=[part])), v1.version_id
     )
-    with pytest.raises(Conflict, match=f"1 unfinished job.*{job}.*cancel them"):
+    with pytest.raises(Conflict, match=f"1 unfinished job.*{job}.*cancel them.*meshrag reap"):
         client.delete_asset(v1.asset_id)
     assert len(client.history(v1.asset_id)) == 1 and client.status(job).state is JobState.queued
     assert client.cancel(job).state is JobState.canceled
@@ -159,3 +159,50 @@ def test_cli_delete(home: Path, capsys: pytest.CaptureFixture[str]) -> None:
     }  # fmt: skip
     assert main(["delete", str(v1.asset_id)]) == 2
     assert f"asset {v1.asset_id} does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("read", ["manifest", "export", "edit", "asset", "history"])
+def test_reads_that_race_a_delete_see_the_asset_whole_or_not_found(
+    client: Client, tmp_path: Path, read: str
+) -> None:
+    """The delete commits right after the read's first statement: the read answers as
+    before the delete (one statement saw it all) or NotFound for the asset; never an
+    AssertionError, an empty history or an asset without its head."""
+    import threading
+
+    from sqlalchemy import event
+
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    part = client.manifest(asset, 1).parts[0].part_id
+    calls = {
+        "manifest": lambda: client.manifest(asset),
+        "export": lambda: client.export(asset, tmp_path / "x.glb"),
+        "edit": lambda: client.submit(EditRequest(asset_id=asset, guidance=PartOps(remove=[part]))),
+        "asset": lambda: client.asset(asset),
+        "history": lambda: client.history(asset),
+    }
+    deleted: list[object] = []
+
+    def after_first(*_: object) -> None:
+        if not deleted:  # from another thread: its own connection, as another request
+            deleted.append("started")
+            worker = threading.Thread(target=lambda: deleted.append(client.delete_asset(asset)))
+            worker.start()
+            worker.join()
+
+    engine = client.rt.db.engine
+    event.listen(engine, "after_cursor_execute", after_first)
+    try:
+        try:
+            out = calls[read]()
+        except NotFound as exc:
+            assert f"asset {asset} does not exist" in str(exc)
+        else:  # answered from what it read before the delete: the whole asset
+            if read == "asset":
+                assert out.head == 1, out  # type: ignore[union-attr]
+            if read == "history":
+                assert [v.number for v in out] == [1]  # type: ignore[union-attr]
+            assert read != "edit", "an edit was submitted onto an asset deleted meanwhile"
+    finally:
+        event.remove(engine, "after_cursor_execute", after_first)
+    assert len(deleted) == 2 and isinstance(deleted[1], AssetDeleted), deleted
