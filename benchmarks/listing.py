@@ -48,6 +48,8 @@ def main() -> int:
     from sqlalchemy import text
 
     from benchmarks.services import bench_env
+    from schemas.paging import page_cursor
+    from storage.models import as_utc
     from worker.client import Client
     from worker.config import Settings
 
@@ -61,10 +63,11 @@ def main() -> int:
                 c.execute(text(sql), {"assets": max(1, args.jobs // 10)})
         print(f"filled {args.jobs} jobs in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         with db.engine.connect() as c:
-            ids = [
-                r[0]
-                for r in c.execute(text("select id from jobs order by created_at desc, id desc"))
-            ]
+            newest = c.execute(
+                text("select id, created_at from jobs order by created_at desc, id desc")
+            ).all()
+            ids = [r[0] for r in newest]
+            cursors = [page_cursor(as_utc(r[1]), r[0]) for r in newest]
             failed = [
                 r[0]
                 for r in c.execute(
@@ -98,6 +101,15 @@ def main() -> int:
             (
                 "jobs",
                 [(d, timed(lambda b=b: client.jobs(limit=50, before=b))) for d, b in depths(ids)],
+            )
+        )
+        cases.append(
+            (
+                "jobs, by cursor",
+                [
+                    (d, timed(lambda b=b: client.jobs(limit=50, before=b)))
+                    for d, b in depths(cursors)
+                ],
             )
         )
         cases.append(

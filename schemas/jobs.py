@@ -11,6 +11,7 @@ from pydantic import BaseModel, Field
 
 from schemas.blobs import BlobRef
 from schemas.errors import ErrorInfo
+from schemas.paging import page_cursor
 
 
 class JobState(StrEnum):
@@ -76,6 +77,12 @@ class JobStatus(BaseModel):
     created_at: datetime
     updated_at: datetime
     finished_at: datetime | None = None
+
+    @property
+    def cursor(self) -> str:
+        """Give it as ``before`` for the page after one that ends with this job (it works
+        on after the job is deleted: :mod:`schemas.paging`)."""
+        return page_cursor(self.created_at, self.job_id)
 
 
 class JobEvent(BaseModel):

@@ -9,6 +9,7 @@ from typing import Any
 from pydantic import BaseModel, Field
 
 from schemas.blobs import BlobRef
+from schemas.paging import page_cursor
 
 
 class PartManifest(BaseModel):
@@ -97,6 +98,12 @@ class AssetInfo(BaseModel):
     name: str | None
     head: int | None
     created_at: datetime
+
+    @property
+    def cursor(self) -> str:
+        """Give it as ``before`` for the page after one that ends with this asset (it
+        works on after the asset is deleted: :mod:`schemas.paging`)."""
+        return page_cursor(self.created_at, self.asset_id)
 
 
 class AssetDeleted(BaseModel):

@@ -1048,22 +1048,33 @@ def job_for_key(session: Session, idempotency_key: str, request_hash: str) -> Jo
 MAX_PAGE = 1000
 
 
-def _page_after(
-    session: Session, model: type[Asset] | type[Job], before: uuid.UUID | None, what: str
-) -> Any:
-    """The keyset condition of a newest-first page that continues after row ``before``
-    (the last row of the previous page): rows created earlier, or at the same instant with
-    a smaller id. NotFound for an unknown ``before``."""
+#: where a page continues: after the row of this id, or after (created_at, id) itself
+Before = uuid.UUID | tuple[datetime, uuid.UUID] | None
+
+
+def _page_after(session: Session, model: type[Asset] | type[Job], before: Before, what: str) -> Any:
+    """The keyset condition of a newest-first page that continues after ``before`` (the
+    last row of the previous page, by id or as its (created_at, id) from a cursor): rows
+    created earlier, or at the same instant with a smaller id. NotFound for the id of a
+    row that does not exist (a cursor needs no row)."""
     if before is None:
         return true()
-    created = session.scalar(select(model.created_at).where(model.id == before))
-    if created is None:
-        raise NotFound(f"{what} {before} does not exist (the page continues after it)")
+    if isinstance(before, tuple):
+        created: datetime | None
+        created, row_id = before
+    else:
+        row_id = before
+        created = session.scalar(select(model.created_at).where(model.id == before))
+        if created is None:
+            raise NotFound(
+                f"{what} {before} does not exist (the page continues after it; a page "
+                "cursor goes on after its row is deleted)"
+            )
     # one row comparison, which an index on (created_at, id) can start its scan at (an
     # OR of the two cases is filtered row by row, from the newest)
     return tuple_(model.created_at, model.id) < tuple_(
         bindparam(None, created, type_=model.created_at.type),
-        bindparam(None, before, type_=model.id.type),
+        bindparam(None, row_id, type_=model.id.type),
     )
 
 
@@ -1087,7 +1098,7 @@ def assets_page(
     *,
     name: str | None = None,
     limit: int = 50,
-    before: uuid.UUID | None = None,
+    before: Before = None,
 ) -> Select[Asset, int]:
     """The statement of :func:`list_assets`."""
     stmt = (
@@ -1104,7 +1115,7 @@ def list_assets(
     *,
     name: str | None = None,
     limit: int = 50,
-    before: uuid.UUID | None = None,
+    before: Before = None,
 ) -> list[tuple[Asset, int | None]]:
     """Assets newest first, with their head version's number (None: no version yet), up
     to ``limit``; with ``name``, only the assets of that name; after asset ``before``."""
@@ -1118,7 +1129,7 @@ def jobs_page(
     asset_id: uuid.UUID | None = None,
     states: Sequence[str] | None = None,
     limit: int = 50,
-    before: uuid.UUID | None = None,
+    before: Before = None,
 ) -> Select[Job]:
     """The statement of :func:`list_jobs`."""
     stmt = (
@@ -1141,7 +1152,7 @@ def list_jobs(
     asset_id: uuid.UUID | None = None,
     states: Sequence[str] | None = None,
     limit: int = 50,
-    before: uuid.UUID | None = None,
+    before: Before = None,
 ) -> Sequence[Job]:
     """Jobs newest first, up to ``limit``: of one asset (NotFound for an unknown one), in
     ``states``, after job ``before``."""

@@ -504,8 +504,8 @@ def _version_summary(r: Any) -> dict[str, Any]:
 
 def _listing(rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str]) -> int:
     """Print rows (pydantic models) as one JSON array, or as a header and a line each."""
-    if as_json:
-        print(json.dumps([r.model_dump(mode="json") for r in rows]))
+    if as_json:  # each row with its page cursor: --before it gives the next page
+        print(json.dumps([{**r.model_dump(mode="json"), "cursor": r.cursor} for r in rows]))
     else:
         print(header)
         for r in rows:
@@ -990,7 +990,9 @@ def _page_options(p: argparse.ArgumentParser, what: str) -> None:
     """A listing's --limit, --before and --json."""
     p.add_argument("--limit", type=int, default=50, help="at most this many (1-1000)")
     p.add_argument(
-        "--before", metavar=what.upper(), help=f"the page after this {what} (the last shown)"
+        "--before",
+        metavar=what.upper(),
+        help=f"the page after this {what} (the last shown: its id, or its cursor from --json)",
     )
     p.add_argument("--json", action="store_true")
 

@@ -31,6 +31,7 @@ from schemas.errors import (
     Unavailable,
 )
 from schemas.jobs import JobEvent, JobResult, JobState, JobStatus
+from schemas.paging import parse_cursor
 from schemas.prompts import (
     VIEW_LABELS,
     CameraSpec,
@@ -654,12 +655,12 @@ class Client:
     ) -> list[JobStatus]:
         """Jobs newest first, up to ``limit`` (1–1000): of one asset (an asset page's edits
         in flight, and the failed ones with their messages), in some ``states`` (an empty
-        list: none). The next page: ``before`` = the last job of this one. A job submitted
-        again after the broker was away at its first submit counts as new (it moves to
-        the top)."""
+        list: none). The next page: ``before`` = the last job's ``cursor`` (or its id,
+        while the job exists). A job submitted again after the broker was away at its
+        first submit counts as new (it moves to the top)."""
         wanted = _states(states)
         aid = parse_id(asset_id, "asset") if asset_id is not None else None
-        after = parse_id(before, "job") if before is not None else None
+        after = _page_start(before, "job")
         if wanted == []:  # no state chosen (a form with no box ticked): no job
             return []
         with self.rt.db.session() as s:
@@ -678,13 +679,13 @@ class Client:
     ) -> list[AssetInfo]:
         """Assets newest first, up to ``limit`` (1–1000), each with its head version's
         number; with ``name``, those of that name (names need not be unique). The next
-        page: ``before`` = the last asset of this one."""
+        page: ``before`` = the last asset's ``cursor`` (or its id, while it exists)."""
         from schemas.fields import AssetName
         from worker.history import checked_field
 
         if name is not None:
             name = checked_field(AssetName, name, "the asset name")
-        after = parse_id(before, "asset") if before is not None else None
+        after = _page_start(before, "asset")
         with self.rt.db.session() as s:
             rows = repo.list_assets(s, name=name, limit=_page_size(limit), before=after)
             return [_asset_info(a, head) for a, head in rows]
@@ -874,6 +875,14 @@ def _asset_info(asset: Asset, head: int | None) -> AssetInfo:
     return AssetInfo(
         asset_id=asset.id, name=asset.name, head=head, created_at=as_utc(asset.created_at)
     )
+
+
+def _page_start(before: uuid.UUID | str | None, what: str) -> repo.Before:
+    """Where a listing's page starts: after a cursor (:mod:`schemas.paging`), or after
+    the row of an id; InvalidRequest for anything else."""
+    if isinstance(before, str) and (cursor := parse_cursor(before)) is not None:
+        return cursor
+    return parse_id(before, what) if before is not None else None
 
 
 def _page_size(limit: int) -> int:

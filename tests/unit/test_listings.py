@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import re
 import uuid
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -151,7 +151,7 @@ def test_listings_refuse_bad_arguments(client: Client) -> None:
         client.jobs(states=["done"])
     with pytest.raises(NotFound, match=r"asset .* does not exist"):
         client.jobs(asset_id=uuid.uuid4())
-    with pytest.raises(NotFound, match=r"job .* does not exist \(the page continues after it\)"):
+    with pytest.raises(NotFound, match=r"job .* does not exist \(the page continues after it"):
         client.jobs(before=uuid.uuid4())
     with pytest.raises(NotFound, match=r"asset .* does not exist"):
         client.assets(before=uuid.uuid4())
@@ -208,3 +208,81 @@ def test_a_multi_line_error_keeps_the_jobs_table_one_row_per_job(
     assert row.endswith("PLY header: …")
     assert cli.main(["jobs", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)[0]["error"]["message"] == info.message
+
+
+def _delete(client: Client, asset_id: uuid.UUID | str) -> None:
+    """Delete the asset, its (queued) jobs canceled first."""
+    for job in client.jobs(asset_id=asset_id):
+        client.cancel(job.job_id)
+    client.delete_asset(asset_id)
+
+
+def test_cursors_page_as_ids_do_and_go_on_after_their_row_is_deleted(client: Client) -> None:
+    """Pages by cursor are the pages by id (ties at one instant included); a page whose
+    last row was deleted meanwhile goes on from its cursor (by id it cannot)."""
+    ids = _rows(client, 13, 2)
+    by_id = _pages(lambda **kw: [a.asset_id for a in client.assets(**kw)], limit=4)
+    pages, before = [], None
+    while page := client.assets(limit=4, before=before):
+        pages.append([a.asset_id for a in page])
+        before = page[-1].cursor
+    assert pages == by_id and sorted(a for p in pages for a in p) == sorted(ids)
+    jobs = [j.job_id for j in client.jobs(limit=1000)]
+    first = client.jobs(limit=5)
+    assert [j.job_id for j in client.jobs(before=first[-1].cursor, limit=1000)] == jobs[5:]
+
+    page = client.assets(limit=4)
+    last = page[-1]
+    rest = [a.asset_id for a in client.assets(before=last.cursor, limit=1000)]
+    job_page = client.jobs(asset_id=None, limit=2 * 4)  # the first four assets' jobs
+    assert {j.asset_id for j in job_page} == {a.asset_id for a in page}
+    _delete(client, last.asset_id)
+    assert [a.asset_id for a in client.assets(before=last.cursor, limit=1000)] == rest
+    with pytest.raises(NotFound, match="a page cursor goes on after its row is deleted"):
+        client.assets(before=last.asset_id)
+    after_jobs = client.jobs(before=job_page[-1].cursor, limit=1000)
+    assert [j.job_id for j in after_jobs] == jobs[8:]  # the deleted asset's jobs were above
+
+
+def test_a_cursor_holds_the_instant_and_the_id_exactly() -> None:
+    from schemas.paging import page_cursor, parse_cursor
+
+    row = uuid.uuid4()
+    for at in (
+        datetime(2026, 12, 13, 7, 30, 1, 123456, tzinfo=UTC),
+        datetime(1970, 1, 1, tzinfo=UTC),
+        datetime(9999, 12, 31, 23, 59, 59, 999999, tzinfo=UTC),
+    ):
+        cursor = page_cursor(at, row)
+        assert re.fullmatch(r"[0-9]+_[0-9a-f]{32}", cursor)  # URL-safe as it is
+        assert parse_cursor(cursor) == (at, row)
+    naive = datetime(2026, 12, 13, 7, 30, 1, 5)  # as SQLite hands it back: UTC
+    assert parse_cursor(page_cursor(naive, row)) == (naive.replace(tzinfo=UTC), row)
+    other_zone = datetime(2026, 12, 13, 8, 30, tzinfo=UTC).astimezone(timezone(timedelta(hours=1)))
+    assert parse_cursor(page_cursor(other_zone, row))[0] == other_zone  # type: ignore[index]
+    for bad in ("", str(row), f"12_{row.hex[:-1]}", f"-5_{row.hex}", f"{'9' * 18}_{row.hex}"):
+        assert parse_cursor(bad) is None, bad
+
+
+def test_a_malformed_cursor_is_refused_as_a_bad_id(client: Client) -> None:
+    with pytest.raises(InvalidRequest, match="job id '12_zz'"):
+        client.jobs(before="12_zz")
+    with pytest.raises(InvalidRequest, match="asset id"):
+        client.assets(before=f"{'9' * 18}_{uuid.uuid4().hex}")  # past the year 9999
+
+
+def test_cli_listings_print_each_rows_cursor(
+    client: Client, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ids = _rows(client, 3, 1)
+    assert cli.main(["assets", "--json", "--limit", "2"]) == 0
+    page = json.loads(capsys.readouterr().out)
+    assert all(set(a) == {"asset_id", "name", "head", "created_at", "cursor"} for a in page)
+    _delete(client, page[-1]["asset_id"])
+    assert cli.main(["assets", "--json", "--before", page[-1]["cursor"]]) == 0
+    rest = json.loads(capsys.readouterr().out)
+    assert {a["asset_id"] for a in page + rest} == {str(a) for a in ids}
+    assert cli.main(["jobs", "--json", "--limit", "1"]) == 0
+    (job,) = json.loads(capsys.readouterr().out)
+    assert cli.main(["jobs", "--json", "--before", job["cursor"]]) == 0
+    assert len(json.loads(capsys.readouterr().out)) == 1  # 3 jobs, less the deleted asset's

@@ -1,0 +1,36 @@
+"""Page cursors: where a newest-first listing page ended, as one URL-safe string.
+
+Listings (``Client.jobs``, ``Client.assets``) are ordered by (created_at, id), newest
+first. A cursor holds both, so the next page needs no lookup of its last row and goes on
+even when that row was deleted meanwhile (an asset deleted, with its jobs). The last
+row's id still works as ``before`` while the row exists.
+"""
+
+from __future__ import annotations
+
+import re
+import uuid
+from datetime import UTC, datetime, timedelta
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+#: microseconds since the epoch (UTC), then the row id's 32 hex digits
+_CURSOR = re.compile(r"([0-9]{1,18})_([0-9a-f]{32})")
+
+
+def page_cursor(created_at: datetime, row_id: uuid.UUID) -> str:
+    """The cursor of a row: ``<microseconds since 1970, UTC>_<id hex>``. A naive
+    ``created_at`` is taken as UTC (as SQLite hands timestamps back)."""
+    at = created_at if created_at.tzinfo is not None else created_at.replace(tzinfo=UTC)
+    return f"{(at - _EPOCH) // timedelta(microseconds=1)}_{row_id.hex}"
+
+
+def parse_cursor(value: str) -> tuple[datetime, uuid.UUID] | None:
+    """(created_at in UTC, id) of a cursor; None for a string that is not one."""
+    match = _CURSOR.fullmatch(value)
+    if match is None:
+        return None
+    try:
+        at = _EPOCH + timedelta(microseconds=int(match.group(1)))
+    except OverflowError:  # past the year 9999
+        return None
+    return at, uuid.UUID(hex=match.group(2))
