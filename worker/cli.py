@@ -502,10 +502,17 @@ def _version_summary(r: Any) -> dict[str, Any]:
     }
 
 
-def _listing(rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str]) -> int:
-    """Print rows (pydantic models) as one JSON array, or as a header and a line each."""
-    if as_json:  # each row with its page cursor: --before it gives the next page
-        print(json.dumps([{**r.model_dump(mode="json"), "cursor": r.cursor} for r in rows]))
+def _listing(
+    rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str], *, paged: bool = False
+) -> int:
+    """Print rows (pydantic models) as one JSON array, or as a header and a line each.
+    ``paged``: each JSON row with its page cursor (``--before`` it: the next page)."""
+    if as_json:
+        dumped = [r.model_dump(mode="json") for r in rows]
+        if paged:
+            for d, r in zip(dumped, rows, strict=True):
+                d["cursor"] = r.cursor
+        print(json.dumps(dumped))
     else:
         print(header)
         for r in rows:
@@ -554,7 +561,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         )
 
     header = f"{'job':<36}  {'state':<9} {'stage':<14} {'asset':<36}  {'created':<25} error"
-    return _listing(rows, args.json, header, line)
+    return _listing(rows, args.json, header, line, paged=True)
 
 
 def cmd_assets(args: argparse.Namespace) -> int:
@@ -567,7 +574,8 @@ def cmd_assets(args: argparse.Namespace) -> int:
             f" {r.name}" if r.name is not None else ""
         )
 
-    return _listing(rows, args.json, f"{'asset':<36}  {'head':>4}  {'created':<25} name", line)
+    header = f"{'asset':<36}  {'head':>4}  {'created':<25} name"
+    return _listing(rows, args.json, header, line, paged=True)
 
 
 def _print_version(r: Any, as_json: bool, verb: str) -> None:
