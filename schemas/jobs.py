@@ -7,7 +7,7 @@ from datetime import datetime
 from enum import StrEnum
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, computed_field
 
 from schemas.blobs import BlobRef
 from schemas.errors import ErrorInfo
@@ -78,10 +78,12 @@ class JobStatus(BaseModel):
     updated_at: datetime
     finished_at: datetime | None = None
 
+    @computed_field  # type: ignore[prop-decorator]
     @property
     def cursor(self) -> str:
-        """Give it as ``before`` for the page after one that ends with this job (it works
-        on after the job is deleted: :mod:`schemas.paging`)."""
+        """Where a page that ends with this job ends: give it as ``before`` for the next
+        page (it works on after the job is deleted: :mod:`schemas.paging`). In the JSON
+        dump too, for a backend that hands it to its page."""
         return page_cursor(self.created_at, self.job_id)
 
 

@@ -25,8 +25,9 @@ def page_cursor(created_at: datetime, row_id: uuid.UUID) -> str:
 
 
 def parse_cursor(value: str) -> tuple[datetime, uuid.UUID] | None:
-    """(created_at in UTC, id) of a cursor; None for a string that is not one."""
-    match = _CURSOR.fullmatch(value)
+    """(created_at in UTC, id) of a cursor (whitespace around it ignored, as around an
+    id); None for a string that is not one."""
+    match = _CURSOR.fullmatch(value.strip())
     if match is None:
         return None
     try:

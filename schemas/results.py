@@ -6,7 +6,7 @@ import uuid
 from datetime import datetime
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, computed_field
 
 from schemas.blobs import BlobRef
 from schemas.paging import page_cursor
@@ -99,10 +99,12 @@ class AssetInfo(BaseModel):
     head: int | None
     created_at: datetime
 
+    @computed_field  # type: ignore[prop-decorator]
     @property
     def cursor(self) -> str:
-        """Give it as ``before`` for the page after one that ends with this asset (it
-        works on after the asset is deleted: :mod:`schemas.paging`)."""
+        """Where a page that ends with this asset ends: give it as ``before`` for the
+        next page (it works on after the asset is deleted: :mod:`schemas.paging`). In the
+        JSON dump too, for a backend that hands it to its page."""
         return page_cursor(self.created_at, self.asset_id)
 
 

@@ -6,7 +6,7 @@ Nothing here knows Celery or the pipeline: the worker's stage functions call the
 from __future__ import annotations
 
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, TypeVar
@@ -281,24 +281,29 @@ def delete_asset(session: Session, asset_id: uuid.UUID) -> DeletedAsset:
     """Delete the asset, its versions, its jobs and their parts, in this transaction.
 
     Refused (:class:`Conflict`, nothing deleted) while a job of the asset is queued or
-    running: its worker would commit a version onto an asset that is gone. The asset row
-    is locked first (as :func:`commit_version` locks it), so a job submitted meanwhile
-    either is seen here or fails its insert once this commits; then its jobs' rows, so a
-    job revived meanwhile is seen queued here or finds itself gone. A failed job kept for
-    a retry (the broker was away at its submit) goes with the asset. Blob rows and files
-    stay: ``storage.gc`` deletes what nothing refers to any more.
+    running: its worker would commit a version onto an asset that is gone. Its jobs' rows
+    are locked (a job revived meanwhile is seen queued here, or finds itself gone), then
+    the asset's row (as :func:`commit_version` locks it: a job submitted meanwhile is seen
+    here, or fails its insert once this commits). A failed job kept for a retry (the
+    broker was away at its submit) goes with the asset. Blob rows and files stay:
+    ``storage.gc`` deletes what nothing refers to any more.
     """
-    asset = _lock_asset(session, asset_id)
-    name = asset.name
     jobs = JOBS.c
-    # every job row locked, not only the unfinished: a failed job a retry is reviving
-    # (revive_undispatched) is either queued when this reads it, or waits and is gone
-    rows = session.execute(
+    # every job row locked, not only the unfinished (a failed job a retry is reviving is
+    # either queued when this reads it, or waits and is gone), and before the asset, in id
+    # order, as finalize (job, then asset) and generator calls (jobs, then parts) lock
+    of_asset = (
         select(jobs.id, jobs.status)
         .where(jobs.asset_id == asset_id)
-        .order_by(jobs.created_at)
+        .order_by(jobs.id)
         .with_for_update()
-    ).all()
+    )
+    session.execute(of_asset)
+    asset = _lock_asset(session, asset_id)
+    name = asset.name
+    # again, with the asset held: a job submitted before its lock (SQLite: the first read
+    # ran before the write lock)
+    rows = session.execute(of_asset).all()
     unfinished = [job_id for job_id, status in rows if status not in FINISHED]
     if unfinished:
         shown = ", ".join(str(j) for j in unfinished[:5])
@@ -859,21 +864,33 @@ def claim_parts(
     return sorted(out, key=lambda p: (p.job_id != job_id, str(p.job_id), p.index))
 
 
+def lock_jobs(session: Session, job_ids: Iterable[uuid.UUID]) -> set[uuid.UUID]:
+    """Lock these jobs' rows (``FOR UPDATE``), in id order: the order every writer takes
+    jobs in, and jobs before their parts (a generator call writing results, a renewal, a
+    cancel, an asset's delete), so no two of them deadlock. Returns the ids that exist
+    (a job deleted with its asset is not there)."""
+    ids = sorted(set(job_ids), key=str)
+    if not ids:
+        return set()
+    return set(
+        session.scalars(
+            select(JOBS.c.id).where(JOBS.c.id.in_(ids)).order_by(JOBS.c.id).with_for_update()
+        ).all()
+    )
+
+
 def renew_claim(session: Session, claim: uuid.UUID) -> int:
     """Renew the lease of the parts ``claim`` still holds, and mark their jobs as moving
     (the reaper leaves them alone). Returns how many parts it holds."""
     now = utcnow()
-    held = session.execute(
-        update(Part)
-        .where(Part.claim == claim, Part.status == CLAIMED)
-        .values(claimed_at=now)
-        .returning(Part.job_id)
-    ).all()
-    # one job at a time, in the order every other writer locks jobs in (by id as text),
-    # so a renewal and a worker writing results for the same jobs cannot deadlock
-    for job in sorted({r.job_id for r in held}, key=str):
+    held = Part.claim == claim, Part.status == CLAIMED
+    jobs = session.scalars(select(Part.job_id).where(*held).distinct()).all()
+    # the jobs first, one at a time in id order (lock_jobs), then their parts
+    for job in sorted(jobs, key=str):
         _update_job(session, job, updated_at=now)
-    return len(held)
+    return len(
+        session.execute(update(Part).where(*held).values(claimed_at=now).returning(Part.id)).all()
+    )
 
 
 def release_claim(session: Session, claim: uuid.UUID) -> None:

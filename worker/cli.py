@@ -502,17 +502,10 @@ def _version_summary(r: Any) -> dict[str, Any]:
     }
 
 
-def _listing(
-    rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str], *, paged: bool = False
-) -> int:
-    """Print rows (pydantic models) as one JSON array, or as a header and a line each.
-    ``paged``: each JSON row with its page cursor (``--before`` it: the next page)."""
+def _listing(rows: list[Any], as_json: bool, header: str, line: Callable[[Any], str]) -> int:
+    """Print rows (pydantic models) as one JSON array, or as a header and a line each."""
     if as_json:
-        dumped = [r.model_dump(mode="json") for r in rows]
-        if paged:
-            for d, r in zip(dumped, rows, strict=True):
-                d["cursor"] = r.cursor
-        print(json.dumps(dumped))
+        print(json.dumps([r.model_dump(mode="json") for r in rows]))
     else:
         print(header)
         for r in rows:
@@ -561,7 +554,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         )
 
     header = f"{'job':<36}  {'state':<9} {'stage':<14} {'asset':<36}  {'created':<25} error"
-    return _listing(rows, args.json, header, line, paged=True)
+    return _listing(rows, args.json, header, line)
 
 
 def cmd_assets(args: argparse.Namespace) -> int:
@@ -575,7 +568,7 @@ def cmd_assets(args: argparse.Namespace) -> int:
         )
 
     header = f"{'asset':<36}  {'head':>4}  {'created':<25} name"
-    return _listing(rows, args.json, header, line, paged=True)
+    return _listing(rows, args.json, header, line)
 
 
 def _print_version(r: Any, as_json: bool, verb: str) -> None:

@@ -880,9 +880,18 @@ def _asset_info(asset: Asset, head: int | None) -> AssetInfo:
 def _page_start(before: uuid.UUID | str | None, what: str) -> repo.Before:
     """Where a listing's page starts: after a cursor (:mod:`schemas.paging`), or after
     the row of an id; InvalidRequest for anything else."""
+    if before is None:
+        return None
     if isinstance(before, str) and (cursor := parse_cursor(before)) is not None:
         return cursor
-    return parse_id(before, what) if before is not None else None
+    try:
+        return parse_id(before, what)
+    except InvalidRequest:
+        article = "an" if what[0] in "aeiou" else "a"
+        raise InvalidRequest(
+            f"before={before!r} is neither {article} {what} id nor a page cursor (a listed "
+            "row's cursor: <microseconds since 1970>_<32 hex digits>)"
+        ) from None
 
 
 def _page_size(limit: int) -> int:

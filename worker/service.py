@@ -709,19 +709,20 @@ def _generate_claimed(
         share = Counter(p.job_id for p in todo)
         after: T | None = None
         with rt.db.session() as s:
+            jobs = sorted({p.job_id for p in claimed} | {own_job}, key=str)
+            present = repo.lock_jobs(s, jobs)  # the jobs before their parts
             repo.record_blobs(s, blobs)
             repo.finish_claimed(s, claim, updates)
-            for job in sorted({p.job_id for p in claimed} | {own_job}, key=str):
+            for job in jobs:
                 stages = (
                     {Stage.generate.value: seconds * share[job] / len(todo)} if share[job] else None
                 )
                 if job == own_job:
                     after = settle(s, stages)
-                    continue
-                try:
+                elif job in present:
                     progress = repo.generation_progress(s, job)
                     repo.add_seconds(s, job, stages=stages, progress=progress)
-                except NotFound:  # canceled, then deleted with its asset, meanwhile
+                else:  # canceled, then deleted with its asset, while its parts were generated
                     log.info("job %s was deleted while parts of it were generated", job)
     except BaseException:
         try:

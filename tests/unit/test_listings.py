@@ -155,7 +155,7 @@ def test_listings_refuse_bad_arguments(client: Client) -> None:
         client.jobs(before=uuid.uuid4())
     with pytest.raises(NotFound, match=r"asset .* does not exist"):
         client.assets(before=uuid.uuid4())
-    with pytest.raises(InvalidRequest, match="asset id 'x'"):
+    with pytest.raises(InvalidRequest, match="before='x' is neither an asset id nor a page cursor"):
         client.assets(before="x")
     with pytest.raises(InvalidRequest, match="NUL"):
         client.assets(name="a\x00b")
@@ -264,11 +264,16 @@ def test_a_cursor_holds_the_instant_and_the_id_exactly() -> None:
         assert parse_cursor(bad) is None, bad
 
 
-def test_a_malformed_cursor_is_refused_as_a_bad_id(client: Client) -> None:
-    with pytest.raises(InvalidRequest, match="job id '12_zz'"):
+def test_a_malformed_cursor_is_refused_naming_both_forms(client: Client) -> None:
+    with pytest.raises(InvalidRequest, match="before='12_zz' is neither a job id nor a page cur"):
         client.jobs(before="12_zz")
-    with pytest.raises(InvalidRequest, match="asset id"):
+    with pytest.raises(InvalidRequest, match="neither an asset id nor a page cursor"):
         client.assets(before=f"{'9' * 18}_{uuid.uuid4().hex}")  # past the year 9999
+    _rows(client, 3, 1)
+    first, *rest = client.jobs()
+    pasted = f"  {first.cursor}\n"  # as a shell's $(…) or a form hands it over
+    assert [j.job_id for j in client.jobs(before=pasted)] == [j.job_id for j in rest]
+    assert client.jobs(limit=1)[0].model_dump(mode="json")["cursor"] == first.cursor
 
 
 def test_cli_listings_print_each_rows_cursor(
