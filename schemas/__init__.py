@@ -90,4 +90,13 @@ def json_schema() -> dict[str, object]:
         AssetDeleted,
     ]
     _, defs = models_json_schema([(m, "validation") for m in models], title="meshrag wire contract")
+    # what the models also write (computed fields, such as a listing row's page cursor):
+    # in their JSON, never read back, so readOnly and not required
+    for model in models:
+        if not model.model_computed_fields:
+            continue
+        written = model.model_json_schema(mode="serialization")["properties"]
+        target = defs["$defs"][model.__name__]["properties"]
+        for name in model.model_computed_fields:
+            target[name] = {**written[name], "readOnly": True}
     return defs

@@ -7,11 +7,11 @@ from datetime import datetime
 from enum import StrEnum
 from typing import Literal
 
-from pydantic import BaseModel, Field, computed_field
+from pydantic import BaseModel, Field
 
 from schemas.blobs import BlobRef
 from schemas.errors import ErrorInfo
-from schemas.paging import page_cursor
+from schemas.paging import cursor_field, page_cursor
 
 
 class JobState(StrEnum):
@@ -78,7 +78,7 @@ class JobStatus(BaseModel):
     updated_at: datetime
     finished_at: datetime | None = None
 
-    @computed_field  # type: ignore[prop-decorator]
+    @cursor_field()  # type: ignore[prop-decorator]
     @property
     def cursor(self) -> str:
         """Where a page that ends with this job ends: give it as ``before`` for the next

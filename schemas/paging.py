@@ -10,11 +10,27 @@ from __future__ import annotations
 
 import re
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
+from typing import Any
+
+from pydantic import computed_field
 
 _EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 #: microseconds since the epoch (UTC), then the row id's 32 hex digits
-_CURSOR = re.compile(r"([0-9]{1,18})_([0-9a-f]{32})")
+CURSOR_PATTERN = "^([0-9]{1,18})_([0-9a-f]{32})$"
+_CURSOR = re.compile(CURSOR_PATTERN)
+
+
+def cursor_field() -> Callable[[Any], Any]:
+    """The decorator of a listed row's ``cursor`` property: a computed field, in the
+    row's JSON and (read-only) in the wire schema, with what it is and its pattern."""
+    return computed_field(
+        description="this row's page cursor: give it as `before` for the next page of the "
+        "listing (it holds the row's creation time and id, so it works after the row is "
+        "deleted)",
+        json_schema_extra={"pattern": CURSOR_PATTERN},
+    )
 
 
 def page_cursor(created_at: datetime, row_id: uuid.UUID) -> str:

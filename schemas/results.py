@@ -6,10 +6,10 @@ import uuid
 from datetime import datetime
 from typing import Any
 
-from pydantic import BaseModel, Field, computed_field
+from pydantic import BaseModel, Field
 
 from schemas.blobs import BlobRef
-from schemas.paging import page_cursor
+from schemas.paging import cursor_field, page_cursor
 
 
 class PartManifest(BaseModel):
@@ -99,7 +99,7 @@ class AssetInfo(BaseModel):
     head: int | None
     created_at: datetime
 
-    @computed_field  # type: ignore[prop-decorator]
+    @cursor_field()  # type: ignore[prop-decorator]
     @property
     def cursor(self) -> str:
         """Where a page that ends with this asset ends: give it as ``before`` for the

@@ -103,3 +103,30 @@ def test_what_the_models_refuse_the_schema_refuses(
     with pytest.raises(ValidationError):
         model.model_validate(payload)
     assert not _validator(model).is_valid(payload), payload
+
+
+def test_what_the_models_write_is_in_the_schema_read_only() -> None:
+    """A listed row's page cursor is in its JSON, and the schema says so (read-only, not
+    required, with its pattern): a backend in another language can check what it gets and
+    hand the cursor back as `before`."""
+    from datetime import UTC, datetime
+
+    from schemas import AssetInfo, JobState, JobStatus
+
+    at = datetime(2026, 12, 13, 7, 30, 1, 250, tzinfo=UTC)
+    rows: list[BaseModel] = [
+        JobStatus(
+            job_id=uuid.uuid4(), asset_id=None, state=JobState.queued, created_at=at, updated_at=at
+        ),
+        AssetInfo(asset_id=uuid.uuid4(), name="chair", head=None, created_at=at),
+    ]
+    for row in rows:
+        dumped = row.model_dump(mode="json")
+        assert dumped["cursor"].startswith("1797147001000250_")
+        _validator(type(row)).validate(dumped)
+        prop = json_schema()["$defs"][type(row).__name__]["properties"]["cursor"]  # type: ignore[index]
+        assert prop["readOnly"] is True and prop["type"] == "string"
+        assert "cursor" not in json_schema()["$defs"][type(row).__name__].get("required", [])  # type: ignore[index]
+        bad = {**dumped, "cursor": "yesterday"}
+        with pytest.raises(jsonschema.ValidationError):
+            _validator(type(row)).validate(bad)
