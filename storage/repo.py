@@ -867,8 +867,8 @@ def claim_parts(
 def lock_jobs(session: Session, job_ids: Iterable[uuid.UUID]) -> set[uuid.UUID]:
     """Lock these jobs' rows (``FOR UPDATE``), in id order: the order every writer takes
     jobs in, and jobs before their parts (a generator call writing results, a renewal, a
-    cancel, an asset's delete), so no two of them deadlock. Returns the ids that exist
-    (a job deleted with its asset is not there)."""
+    plan writing its parts, a cancel, an asset's delete), so no two of them deadlock.
+    Returns the ids that exist (a job deleted with its asset is not there)."""
     ids = sorted(set(job_ids), key=str)
     if not ids:
         return set()

@@ -535,3 +535,45 @@ def test_a_delete_while_a_lease_is_renewed_waits_or_goes_first(
             assert repo.parts_of(s, doomed) == []
     finally:
         rt.db.dispose()
+
+
+def test_a_plan_delivered_again_while_a_call_writes_the_jobs_parts_waits_for_it(
+    own_pg_url: str, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """plan delivered a second time (its worker was lost) rewrites the job's parts while a
+    generator call, started on the first plan's parts, writes its results. Both take the
+    job's row before its parts, so the plan waits for the call instead of deadlocking
+    (PostgreSQL would abort one after 1 s, inside the 1.5 s the call holds its lock)."""
+    import threading
+
+    from storage import repo
+    from worker import service
+
+    client, x, _, _ = _two_planned_jobs(own_pg_url, tmp_path)
+    rt = client.rt
+    locked = threading.Event()
+    calling: dict[str, Any] = {}
+    real_record, real_segment = repo.record_blobs, service._segment
+
+    def record(s: Any, refs: Any) -> None:  # the call's results transaction, its job locked
+        if threading.current_thread() is calling.get("thread"):
+            locked.set()
+            time.sleep(1.5)
+        real_record(s, refs)
+
+    def segment(*args: Any) -> Any:  # the second plan, before its last transaction
+        calling["thread"] = _in_thread(lambda: service.generate_batch(rt, x, 0), calling)
+        assert locked.wait(30)
+        return real_segment(*args)
+
+    monkeypatch.setattr(repo, "record_blobs", record)
+    monkeypatch.setattr(service, "_segment", segment)
+    try:
+        assert service.plan(rt, x) == [0]
+        calling["thread"].join(30)
+        assert isinstance(calling["value"], dict), calling["value"]
+        with rt.db.session() as s:  # the plan came last: its parts, to generate again
+            assert [p.status for p in repo.parts_of(s, x)] == ["pending"] * 3
+        assert client.status(x).stage == "generate"
+    finally:
+        rt.db.dispose()
