@@ -77,8 +77,14 @@ def record_blobs(session: Session, refs: Sequence[BlobRef]) -> None:
     """Remember blobs the database refers to: one INSERT … ON CONFLICT DO NOTHING.
 
     One statement whatever the count (an executemany), so its compiled form is cached.
+    The rows go in key order: an insert of a key another open transaction inserted waits
+    for it, so two transactions writing the same new blobs (identical part meshes of
+    identical jobs) in opposite orders would deadlock.
     """
-    rows = {r.key: {"key": r.key, "size": r.size, "media_type": r.media_type} for r in refs}
+    rows = {
+        r.key: {"key": r.key, "size": r.size, "media_type": r.media_type}
+        for r in sorted(refs, key=lambda r: r.key)
+    }
     if not rows:
         return
     dialect = session.get_bind().dialect.name
@@ -900,6 +906,8 @@ def release_claim(session: Session, claim: uuid.UUID) -> None:
     now = utcnow()
     p, j = PARTS.c, JOBS.c
     held = and_(p.claim == claim, p.status == CLAIMED)
+    # the jobs first (lock_jobs), as a renewal of this claim or a delete of its jobs take them
+    lock_jobs(session, session.scalars(select(p.job_id).where(held).distinct()).all())
     session.execute(
         update(PARTS)
         .where(held, p.job_id.in_(select(j.id).where(j.status.in_(FINISHED))))

@@ -577,3 +577,68 @@ def test_a_plan_delivered_again_while_a_call_writes_the_jobs_parts_waits_for_it(
         assert client.status(x).stage == "generate"
     finally:
         rt.db.dispose()
+
+
+def test_a_failed_call_giving_its_claim_back_while_it_is_renewed_does_not_deadlock(
+    own_pg_url: str, tmp_path: Any
+) -> None:
+    """A call that failed gives its claim back (two statements on its parts: a canceled
+    job's fail, the rest go pending) while the lease renewer renews the same claim. Both
+    take the claim's jobs first, so the renewal waits, then finds nothing held."""
+    import threading
+    import uuid
+
+    from sqlalchemy import event
+
+    from storage import repo
+    from storage.models import utcnow
+    from worker.service import pool_key
+
+    client, x, d, _ = _two_planned_jobs(own_pg_url, tmp_path)
+    rt = client.rt
+    claim = uuid.uuid4()
+    with rt.db.session() as s:
+        held = repo.claim_parts(
+            s,
+            job_id=x,
+            batch=0,
+            pool=pool_key("standin", {"seconds_per_call": 0.001}),
+            limit=8,
+            claim=claim,
+            worker="w",
+            lease_cutoff=utcnow(),
+            fill=True,
+        )
+        assert len(held) == 6
+        # the job whose parts lie last on disk is the canceled one: the renewal's scan then
+        # takes the other job's parts before it meets one the release holds
+        last = s.execute(text("SELECT job_id FROM parts ORDER BY ctid DESC LIMIT 1")).scalar()
+    x, d = (d, x) if last == x else (x, d)
+    with rt.db.session() as s:
+        repo.request_cancel(s, d)
+        repo.cancel_job(s, d)
+    renewing: dict[str, Any] = {}
+    releaser = threading.current_thread()
+
+    def renew() -> int:
+        with rt.db.session() as s:
+            return repo.renew_claim(s, claim)
+
+    def between(conn: Any, cur: Any, statement: str, *_: Any) -> None:
+        second = statement.startswith("UPDATE parts") and "error" not in statement
+        if threading.current_thread() is releaser and second and "thread" not in renewing:
+            renewing["thread"] = _in_thread(renew, renewing)
+            time.sleep(0.5)  # the renewal under way while the release is half done
+
+    event.listen(rt.db.engine, "before_cursor_execute", between)
+    try:
+        with rt.db.session() as s:
+            repo.release_claim(s, claim)
+        renewing["thread"].join(30)
+        assert renewing["value"] == 0, renewing["value"]  # waited, then held nothing
+        with rt.db.session() as s:
+            assert [p.status for p in repo.parts_of(s, x)] == ["pending"] * 3
+            assert [p.status for p in repo.parts_of(s, d)] == ["failed"] * 3
+    finally:
+        event.remove(rt.db.engine, "before_cursor_execute", between)
+        rt.db.dispose()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import uuid
 from pathlib import Path
+from typing import Any
 
 import pytest
 from alembic.autogenerate import compare_metadata
@@ -298,3 +299,25 @@ def test_a_job_that_ends_unsucceeded_leaves_no_part_pending(db: Database, end: s
     with db.session() as s:
         part = next(p for p in repo.parts_of(s, job_id) if p.index == 0)
         assert (part.status, part.error) == ("failed", "not generated: the job had ended")
+
+
+def test_blob_rows_go_in_key_order_whatever_order_they_come_in(db: Database) -> None:
+    """Two transactions recording the same new blobs (identical part meshes of identical
+    jobs) in opposite orders would each wait for a key the other inserted: a deadlock on
+    PostgreSQL. The rows are sent in key order, once each."""
+    from sqlalchemy import event
+
+    sent: list[list[str]] = []
+
+    def capture(conn: Any, cur: Any, statement: str, params: Any, ctx: Any, many: bool) -> None:
+        if statement.startswith("INSERT INTO blobs"):
+            rows = params if many else [params]
+            sent.append([r[0] if isinstance(r, tuple | list) else r["key"] for r in rows])
+
+    event.listen(db.engine, "before_cursor_execute", capture)
+    try:
+        with db.session() as s:
+            repo.record_blobs(s, [_ref(9), _ref(2), _ref(5), _ref(2)])
+    finally:
+        event.remove(db.engine, "before_cursor_execute", capture)
+    assert sent == [[_ref(2).key, _ref(5).key, _ref(9).key]]
