@@ -424,6 +424,32 @@ def _two_planned_jobs(own_pg_url: str, tmp_path: Any) -> tuple[Any, Any, Any, An
         return client, x, doomed, repo.get_job(s, doomed).asset_id
 
 
+def _claim_both(rt: Any, x: Any) -> Any:
+    """One claim on both planned jobs' six parts (x's batch, filled with the other's), as
+    a generator call of x's task takes them; its id."""
+    import uuid
+
+    from storage import repo
+    from storage.models import utcnow
+    from worker.service import pool_key
+
+    claim = uuid.uuid4()
+    with rt.db.session() as s:
+        held = repo.claim_parts(
+            s,
+            job_id=x,
+            batch=0,
+            pool=pool_key("standin", {"seconds_per_call": 0.001}),
+            limit=8,
+            claim=claim,
+            worker="w",
+            lease_cutoff=utcnow(),
+            fill=True,
+        )
+    assert len(held) == 6 and len({p.job_id for p in held}) == 2
+    return claim
+
+
 def _in_thread(call: Any, out: dict[str, Any]) -> Any:
     import threading
 
@@ -488,29 +514,13 @@ def test_a_delete_while_a_lease_is_renewed_waits_or_goes_first(
     """A renewal of a claim holding parts of two jobs, paused in its transaction while
     one job's asset is deleted: the renewal takes the jobs before the parts, as the delete
     does, so neither deadlocks; the renewal holds the other job's parts still."""
-    import uuid
 
     from schemas import AssetDeleted
     from storage import repo
-    from storage.models import utcnow
-    from worker.service import pool_key
 
     client, x, doomed, doomed_asset = _two_planned_jobs(own_pg_url, tmp_path)
     rt = client.rt
-    claim = uuid.uuid4()
-    with rt.db.session() as s:
-        held = repo.claim_parts(
-            s,
-            job_id=x,
-            batch=0,
-            pool=pool_key("standin", {"seconds_per_call": 0.001}),
-            limit=8,
-            claim=claim,
-            worker="w",
-            lease_cutoff=utcnow(),
-            fill=True,
-        )
-    assert {p.job_id for p in held} == {x, doomed} and len(held) == 6
+    claim = _claim_both(rt, x)
     with rt.db.session() as s:
         repo.request_cancel(s, doomed)
         repo.cancel_job(s, doomed)
@@ -586,30 +596,15 @@ def test_a_failed_call_giving_its_claim_back_while_it_is_renewed_does_not_deadlo
     job's fail, the rest go pending) while the lease renewer renews the same claim. Both
     take the claim's jobs first, so the renewal waits, then finds nothing held."""
     import threading
-    import uuid
 
     from sqlalchemy import event
 
     from storage import repo
-    from storage.models import utcnow
-    from worker.service import pool_key
 
     client, x, d, _ = _two_planned_jobs(own_pg_url, tmp_path)
     rt = client.rt
-    claim = uuid.uuid4()
+    claim = _claim_both(rt, x)
     with rt.db.session() as s:
-        held = repo.claim_parts(
-            s,
-            job_id=x,
-            batch=0,
-            pool=pool_key("standin", {"seconds_per_call": 0.001}),
-            limit=8,
-            claim=claim,
-            worker="w",
-            lease_cutoff=utcnow(),
-            fill=True,
-        )
-        assert len(held) == 6
         # the job whose parts lie last on disk is the canceled one: the renewal's scan then
         # takes the other job's parts before it meets one the release holds
         last = s.execute(text("SELECT job_id FROM parts ORDER BY ctid DESC LIMIT 1")).scalar()
