@@ -1,6 +1,11 @@
 """Data access for jobs, parts, assets and versions. Functions take an open Session.
 
 Nothing here knows Celery or the pipeline: the worker's stage functions call these.
+
+Lock order. A transaction that writes several of these takes their rows in this order, so
+no two deadlock on PostgreSQL: jobs (by id: :func:`lock_jobs`), then the asset
+(:func:`_lock_asset`), then blob rows (by key: :func:`record_blobs`), then parts and
+versions. Claims take parts only, and skip the locked ones.
 """
 
 from __future__ import annotations

@@ -231,9 +231,9 @@ def plan(
             for i in members
         ]
     with rt.db.session() as s:
-        repo.record_blobs(s, [*([seg_ref] if seg_ref else []), *lift_refs])
-        # the job's row before its parts (repo.lock_jobs): a redelivered plan rewriting
-        # them waits for a generator call writing the first plan's, not a deadlock
+        # the job's row before its blobs and parts (storage.repo's lock order): a
+        # redelivered plan rewriting them waits for a generator call writing the first
+        # plan's, not a deadlock
         repo.add_seconds(
             s,
             job_id,
@@ -245,6 +245,7 @@ def plan(
             stage=Stage.generate.value if rows else Stage.retrieve.value,
             progress=0.0,
         )
+        repo.record_blobs(s, [*([seg_ref] if seg_ref else []), *lift_refs])
         repo.add_parts(s, job_id, rows)
     if on_progress is not None:
         on_progress(Stage.segment, 1.0)
