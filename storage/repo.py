@@ -36,6 +36,7 @@ from sqlalchemy.sql import Select
 from schemas.blobs import BlobRef
 from schemas.errors import Conflict, ErrorCode, ErrorInfo, InvalidRequest, NotFound
 from schemas.jobs import JobState
+from schemas.results import AssetDeleted
 from storage.db import job_changed
 from storage.models import Asset, AssetVersion, Blob, Job, Part, utcnow
 
@@ -279,16 +280,7 @@ def commit_version(
     return version
 
 
-@dataclass(frozen=True)
-class DeletedAsset:
-    """What :func:`delete_asset` removed."""
-
-    name: str | None
-    versions: int
-    jobs: int
-
-
-def delete_asset(session: Session, asset_id: uuid.UUID) -> DeletedAsset:
+def delete_asset(session: Session, asset_id: uuid.UUID) -> AssetDeleted:
     """Delete the asset, its versions, its jobs and their parts, in this transaction.
 
     Refused (:class:`Conflict`, nothing deleted) while a job of the asset is queued or
@@ -337,7 +329,8 @@ def delete_asset(session: Session, asset_id: uuid.UUID) -> DeletedAsset:
     deleted_jobs = session.execute(delete(JOBS).where(jobs.asset_id == asset_id))
     session.execute(delete(ASSETS).where(ASSETS.c.id == asset_id))
     session.expunge(asset)
-    return DeletedAsset(
+    return AssetDeleted(
+        asset_id=asset_id,
         name=name,
         versions=int(versions.rowcount),  # type: ignore[attr-defined]
         jobs=int(deleted_jobs.rowcount),  # type: ignore[attr-defined]

@@ -474,9 +474,11 @@ class Client:
         deleted since it was checked (the job's reference to it failed)."""
         if asset_id is None:
             return
-        with self.rt.db.session() as s:
-            if s.get(Asset, asset_id) is None:
-                raise NotFound(f"asset {asset_id} does not exist (it was deleted meanwhile)")
+        try:
+            with self.rt.db.session() as s:
+                repo.get_asset(s, asset_id)
+        except NotFound as exc:
+            raise NotFound(f"{exc} (it was deleted meanwhile)") from None
 
     def _insert_job(
         self, request: GenerateRequest | EditRequest, base_id: uuid.UUID | None = None
@@ -770,8 +772,7 @@ class Client:
         refers to them (another asset holding the same bytes keeps them)."""
         aid = parse_id(asset_id, "asset")
         with self.rt.db.session() as s:
-            gone = repo.delete_asset(s, aid)
-        return AssetDeleted(asset_id=aid, name=gone.name, versions=gone.versions, jobs=gone.jobs)
+            return repo.delete_asset(s, aid)
 
     @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:

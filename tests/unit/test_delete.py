@@ -4,8 +4,6 @@ next gc (what another asset shares stays); refused while a job of it may still r
 from __future__ import annotations
 
 import json
-import os
-import time
 import uuid
 from pathlib import Path
 
@@ -24,14 +22,12 @@ from schemas import (
     PartOps,
 )
 from storage.blobs import LocalBlobStore
-from storage.gc import keys_in
 from storage.models import Asset, AssetVersion, Job, Part
 from tests.unit.scenes import two_boxes_obj
+from tests.unit.test_gc import DAY, _age, _version_keys
 from worker.cli import main
 from worker.client import Client
 from worker.config import Settings
-
-DAY = 86400.0
 
 
 @pytest.fixture
@@ -47,19 +43,9 @@ def _rows(client: Client, model: type, **where: object) -> int:
         return int(s.scalar(q) or 0)
 
 
-def _version_keys(client: Client, asset: uuid.UUID) -> set[str]:
-    """Every key the asset's versions need: GLBs, manifests and what the manifests name."""
-    keys: set[str] = set()
-    for v in client.history(asset):
-        keys |= {v.mesh.key, v.manifest.key}
-        keys |= set(keys_in(json.loads(client.rt.blobs.get(v.manifest.key))))
-    return keys
-
-
-def _age(store: LocalBlobStore, seconds: float) -> None:
-    then = time.time() - seconds
-    for key, _ in list(store.stored()):
-        os.utime(store.path_for(key), (then, then))
+def _needed(client: Client, asset: uuid.UUID) -> set[str]:
+    """Every key the asset's versions need (test_gc's _version_keys of each)."""
+    return set().union(*(_version_keys(client, asset, v.number) for v in client.history(asset)))
 
 
 def test_an_asset_goes_with_its_versions_jobs_and_parts_and_gc_takes_only_its_own_blobs(
@@ -79,7 +65,7 @@ def test_an_asset_goes_with_its_versions_jobs_and_parts_and_gc_takes_only_its_ow
     other = client.wait(client.submit(GenerateRequest(prompt=prompt, seed=1)), 120)
     assert other.state is JobState.succeeded and other.result is not None, other.error
     kept = other.result.asset_id
-    doomed_keys, kept_keys = _version_keys(client, doomed), _version_keys(client, kept)
+    doomed_keys, kept_keys = _needed(client, doomed), _needed(client, kept)
     assert prompt.blob.key in doomed_keys & kept_keys
 
     gone = client.delete_asset(str(doomed))
