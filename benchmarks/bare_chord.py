@@ -11,23 +11,33 @@ import time
 
 from celery import Celery, chord
 
-broker = os.environ["BENCH_BROKER_URL"]
-app = Celery("bare", broker=broker, backend=broker)
-app.conf.update(
-    task_serializer="json",
-    result_serializer="json",
-    accept_content=["json"],
-    task_acks_late=True,
-    task_reject_on_worker_lost=True,
-    worker_prefetch_multiplier=1,
-    broker_transport_options={"visibility_timeout": 7200},
-    task_routes={
-        "bare.plan": {"queue": "bench_front"},
-        "bare.gen": {"queue": "bench_gpu"},
-        "bare.fin": {"queue": "bench_finalize"},
-    },
-    worker_hijack_root_logger=False,
-)
+
+def chord_app(name: str) -> Celery:
+    """A Celery app with meshrag's settings (``worker.app``) whose tasks ``<name>.plan``,
+    ``<name>.gen`` and ``<name>.fin`` go to the queues ``<queue>_front``, ``_gpu`` and
+    ``_finalize`` (queue: ``bench`` for the bare chord, ``name`` otherwise)."""
+    broker = os.environ["BENCH_BROKER_URL"]
+    queue = "bench" if name == "bare" else name
+    celery_app = Celery(name, broker=broker, backend=broker)
+    celery_app.conf.update(
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        broker_transport_options={"visibility_timeout": 7200},
+        task_routes={
+            f"{name}.plan": {"queue": f"{queue}_front"},
+            f"{name}.gen": {"queue": f"{queue}_gpu"},
+            f"{name}.fin": {"queue": f"{queue}_finalize"},
+        },
+        worker_hijack_root_logger=False,
+    )
+    return celery_app
+
+
+app = chord_app("bare")
 
 
 @app.task(name="bare.plan")

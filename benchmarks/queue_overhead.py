@@ -1,12 +1,16 @@
 """Queue overhead of a distributed meshrag job vs a bare Celery chord of the same shape.
 
 Needs Redis and PostgreSQL on this machine (the integration-test services). Starts one
-meshrag worker per queue and one bare-chord worker per queue, runs the same prompt N times
-distributed, interleaved with the bare chord, and prints, side by side from the same run:
+meshrag worker per queue, one bare-chord worker per queue and one floor-chord worker per
+queue, runs the same prompt N times distributed, interleaved with both chords, and prints,
+side by side from the same run:
 
 * per-stage compute seconds (median over runs), retrieval ms per part (median);
 * our wall time, compute time, and overhead = wall − compute;
-* the bare chord's wall time (its overhead: it computes nothing), and the ratio.
+* the bare chord's wall time (its overhead: it computes nothing), and the ratio;
+* the floor chord's wall time (``benchmarks/floor_chord.py``: the bare chord plus the
+  fewest durable writes the job contract needs, one commit per step, blobs of this job's
+  sizes), its ratio to the bare chord, and ours to it.
 
     .venv/bin/python benchmarks/queue_overhead.py [--runs 7] [--prompt FILE]
 """
@@ -14,6 +18,7 @@ distributed, interleaved with the bare chord, and prints, side by side from the 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -58,26 +63,35 @@ def main() -> int:
 
     with bench_env(tmp, 12, "bench") as env:
         env["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
+        os.environ["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
+        import psycopg
+
+        from benchmarks import floor_chord
+
         r = redis.Redis.from_url(env["MESHRAG_BROKER_URL"])
         cluster = Cluster(env=env, logs=tmp / "logs")
         try:
             client = Client(Settings.from_env(env))
             client.rt.db.migrate()
+            floor_chord.create_tables(env["MESHRAG_DATABASE_URL"])
             for q in ("front", "gpu", "finalize"):
                 cluster.start(q, q)
                 cluster.start(f"bare-{q}", f"bench_{q}", app="benchmarks.bare_chord")
+                cluster.start(f"floor-{q}", f"floor_{q}", app="benchmarks.floor_chord")
             cluster.wait_ready()
-            os.environ["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
             from benchmarks.bare_chord import app as bare_app
+
+            floor_db = psycopg.connect(floor_chord.dsn(env["MESHRAG_DATABASE_URL"]))
 
             prompt = client.upload_prompt(prompt_path)
             ours: list[dict[str, float]] = []
             bare: list[float] = []
+            floor: list[float] = []
             batches = 0
             print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
             for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
                 # Both sides: wall = from just before submit to the end timestamp the last task
-                # wrote (job.finished_at here, a Redis key for the bare chord), so how fast the
+                # wrote (job.finished_at here, a Redis key for the two chords), so how fast the
                 # caller polls does not enter either number.
                 t0 = time.time()
                 job = client.submit(
@@ -124,9 +138,26 @@ def main() -> int:
                 while (done := r.get(f"bare:done:{run}")) is None:
                     time.sleep(0.1)
                 bare_wall = float(done) - t0
+
+                # the floor chord writes blobs of this job's sizes (read outside its clock)
+                manifest = json.loads(client.rt.blobs.get(st.result.manifest))
+                sizes = {
+                    "seg": manifest["segmentation"]["size"],
+                    "parts": [p["mesh"]["size"] for p in manifest["parts"]],
+                    "glb": st.result.mesh.size,
+                    "manifest": st.result.manifest.size,
+                }
+                request = {"prompt": prompt.blob.key, "sizes": sizes, "batch_size": args.batch_size}
+                run = str(uuid.uuid4())
+                t0 = time.time()
+                floor_chord.submit(floor_db, run, request)
+                while (done := r.get(f"floor:done:{run}")) is None:
+                    time.sleep(0.1)
+                floor_wall = float(done) - t0
                 if i > 0:
                     ours.append(row)
                     bare.append(bare_wall)
+                    floor.append(floor_wall)
 
             med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
             print(f"\nparts {parts}, batches {batches} (batch size {args.batch_size})")
@@ -166,7 +197,14 @@ def main() -> int:
                 f"   {med['queued'] / bare_med:6.2f}x bare   (submit + between tasks)"
             )
             print(f"  bare chord wall              {bare_med:8.4f}   (same shape, no work)")
+            floor_med = statistics.median(floor)
+            print(
+                f"  floor chord wall             {floor_med:8.4f}"
+                f"   {floor_med / bare_med:6.2f}x bare   (bare + the fewest durable writes)"
+            )
+            print(f"  our overhead / floor         {med['overhead'] / floor_med:8.2f}x")
             print("  target: overhead within 2x of the bare chord")
+            floor_db.close()
             return 0
         finally:
             cluster.stop_all()
