@@ -110,9 +110,11 @@ class AssetInfo(BaseModel):
 
 class AssetDeleted(BaseModel):
     """What deleting an asset removed: the asset, its versions and its jobs (their blobs
-    stay until ``meshrag gc`` finds nothing refers to them)."""
+    stay until ``meshrag gc`` finds nothing refers to them), and which of those jobs the
+    delete canceled first (asked with ``cancel``; counted in ``jobs``)."""
 
     asset_id: uuid.UUID
     name: str | None
     versions: int
     jobs: int
+    canceled: list[uuid.UUID] = Field(default_factory=list)

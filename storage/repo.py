@@ -337,6 +337,16 @@ def delete_asset(session: Session, asset_id: uuid.UUID) -> AssetDeleted:
     )
 
 
+def unfinished_jobs(session: Session, asset_id: uuid.UUID) -> list[uuid.UUID]:
+    """The asset's queued and running jobs' ids, in id order."""
+    stmt = (
+        select(JOBS.c.id)
+        .where(JOBS.c.asset_id == asset_id, JOBS.c.status.not_in(FINISHED))
+        .order_by(JOBS.c.id)
+    )
+    return list(session.scalars(stmt))
+
+
 def head_moved_message(
     session: Session, asset_id: uuid.UUID, expected: uuid.UUID | str | None, head: uuid.UUID | None
 ) -> str:

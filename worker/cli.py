@@ -595,14 +595,16 @@ def cmd_revert(args: argparse.Namespace) -> int:
 
 
 def cmd_delete(args: argparse.Namespace) -> int:
-    gone = _client(Settings.from_env()).delete_asset(args.asset)
+    client = _client(Settings.from_env())
+    gone = client.delete_asset(args.asset, cancel=args.cancel, timeout=args.timeout)
     if args.json:
         print(gone.model_dump_json())
     else:
         name = f" ({gone.name})" if gone.name is not None else ""
+        canceled = f", {len(gone.canceled)} of them canceled first" if gone.canceled else ""
         print(
             f"deleted asset {gone.asset_id}{name}: {gone.versions} version(s), "
-            f"{gone.jobs} job(s); `meshrag gc` deletes its blobs once past its grace"
+            f"{gone.jobs} job(s){canceled}; `meshrag gc` deletes its blobs once past its grace"
         )
     return 0
 
@@ -1158,9 +1160,21 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "delete",
-        help="delete an asset, its versions and its jobs (refused while a job of it runs)",
+        help="delete an asset, its versions and its jobs (refused while a job of it runs, "
+        "unless --cancel)",
     )
     p.add_argument("asset")
+    p.add_argument(
+        "--cancel",
+        action="store_true",
+        help="cancel the asset's queued and running jobs first, wait for them to stop",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="with --cancel: seconds to wait for the jobs to stop (default 60)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.set_defaults(func=cmd_delete)
 

@@ -23,6 +23,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from schemas.blobs import BlobRef
 from schemas.errors import (
+    Conflict,
     ErrorCode,
     ErrorInfo,
     InvalidPrompt,
@@ -764,15 +765,60 @@ class Client:
             return _asset_info(*repo.asset_with_head(s, aid))
 
     @_answers
-    def delete_asset(self, asset_id: uuid.UUID | str) -> AssetDeleted:
+    def delete_asset(
+        self, asset_id: uuid.UUID | str, *, cancel: bool = False, timeout: float = 60.0
+    ) -> AssetDeleted:
         """Delete an asset for good: the asset, its versions, its jobs and their parts,
         in one transaction. Refused (:class:`~schemas.errors.Conflict`, nothing deleted)
         while one of its jobs is queued or running: cancel it, or let it finish, first.
         Its blobs stay until :meth:`collect_garbage` (``meshrag gc``) finds nothing else
-        refers to them (another asset holding the same bytes keeps them)."""
+        refers to them (another asset holding the same bytes keeps them).
+
+        With ``cancel``, the asset's queued and running jobs are canceled first (a queued
+        one at once, a running one at its worker's next stage or batch) and waited for, up
+        to ``timeout`` seconds in all, then the asset is deleted; a job submitted
+        meanwhile is canceled too. A job that has not stopped by then (its worker is gone:
+        ``meshrag reap`` ends it) is a Conflict, and nothing is deleted (the jobs stay
+        canceled). The result's ``canceled`` lists the jobs this call canceled."""
         aid = parse_id(asset_id, "asset")
-        with self.rt.db.session() as s:
-            return repo.delete_asset(s, aid)
+        if not 0 <= timeout < float("inf"):
+            raise InvalidRequest(f"timeout must be a number of seconds >= 0, got {timeout}")
+        deadline = time.monotonic() + timeout
+        canceled: list[uuid.UUID] = []
+        rounds = 0
+        while True:
+            try:
+                with self.rt.db.session() as s:
+                    gone = repo.delete_asset(s, aid)
+                return gone.model_copy(update={"canceled": canceled})
+            except Conflict:
+                # past the deadline, jobs submitted faster than they are canceled: give up
+                if not cancel or (rounds > 0 and time.monotonic() > deadline):
+                    raise
+            rounds += 1
+            with self.rt.db.session() as s:
+                pending = repo.unfinished_jobs(s, aid)
+            if not pending:  # they finished between the two reads: delete again, soon
+                time.sleep(0.05)
+            for job in pending:
+                with self.rt.db.session() as s:
+                    try:
+                        repo.request_cancel(s, job)
+                    except NotFound:  # it finished and went meanwhile
+                        continue
+                if job not in canceled:
+                    canceled.append(job)
+            for job in pending:
+                try:
+                    self.wait(job, timeout=max(0.0, deadline - time.monotonic()))
+                except NotFound:
+                    continue
+                except TimeoutError:
+                    raise Conflict(
+                        f"job {job} of asset {aid} has not stopped {timeout:g} s after its "
+                        "cancel (a running job stops at its worker's next stage or batch; "
+                        "one whose worker is gone ends at `meshrag reap`); nothing deleted"
+                    ) from None
 
     @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:

@@ -152,7 +152,8 @@ def plan(
     """Load and validate the prompt (lift it; for an edit, decide what is kept), segment
     what must be generated, store the parts. Returns the batch numbers: ``[]`` when nothing
     is to be generated (an edit that only removes parts) and finalize comes next, None when
-    the job is finished already (a redelivered message) and nothing comes next.
+    the job is finished already (a redelivered message) or gone (canceled, then deleted
+    with its asset) and nothing comes next.
 
     Re-running plan for the same job rewrites the same part rows (blobs are
     content-addressed), so a redelivered message is harmless.
@@ -161,7 +162,10 @@ def plan(
     from worker.pipeline.stages import cloud_to_npz, make_batches
 
     with rt.db.session() as s:
-        job = repo.get_job(s, job_id)
+        try:
+            job = repo.get_job(s, job_id)
+        except NotFound:  # canceled, then deleted with its asset, before its plan ran
+            return None
         if JobState(job.status).finished:
             return None
         if job.cancel_requested:
@@ -762,13 +766,17 @@ def finalize(
     """Place every generated part, assemble the GLB, and commit the asset's next version.
 
     The version row, the head move and the job's success are one transaction: a failure
-    anywhere leaves no version behind.
+    anywhere leaves no version behind. Returns the job's result, or None when it ended
+    without one (canceled, failed) or is gone (canceled, then deleted with its asset).
     """
     from worker.pipeline.assemble import export_scene, mesh_from_bytes
     from worker.pipeline.stages import place_part
 
     with rt.db.session() as s:
-        job = repo.get_job(s, job_id)
+        try:
+            job = repo.get_job(s, job_id)
+        except NotFound:  # canceled, then deleted with its asset, before its finalize ran
+            return None
         if JobState(job.status).finished:
             return JobResult.model_validate(job.result) if job.result else None
         if job.cancel_requested:

@@ -450,6 +450,42 @@ def test_cancel_a_distributed_job(dclient: Client, chair_ply: Path) -> None:
         assert s.query(AssetVersion).filter_by(job_id=second).count() == 0
 
 
+def test_delete_with_cancel_stops_a_distributed_job_first(
+    dclient: Client, chair_ply: Path, cluster: Cluster
+) -> None:
+    """An asset whose job is generating on the gpu worker (one part per task, 0.3 s each):
+    the delete cancels the job, waits for it to stop, deletes it with the asset; the job's
+    tasks still queued find it gone and end quietly, and the workers go on."""
+    import time
+
+    from schemas import NotFound
+
+    prompt = dclient.upload_prompt(chair_ply)
+    job = dclient.submit(
+        GenerateRequest(
+            prompt=prompt,
+            asset_name="busy",
+            generator="standin",
+            generator_config={"seconds_per_call": 0.3},
+            batch_size=1,
+            seed=21,
+        )
+    )
+    deadline = time.monotonic() + 120
+    while (st := dclient.status(job)).stage != "generate" or st.progress == 0:
+        assert not st.state.finished and time.monotonic() < deadline, st
+        time.sleep(0.02)
+    assert st.asset_id is not None
+    gone = dclient.delete_asset(st.asset_id, cancel=True, timeout=120)
+    assert gone.canceled == [job] and gone.jobs == 1 and gone.versions == 0, gone
+    with pytest.raises(NotFound):
+        dclient.status(job)
+    after = dclient.wait(dclient.submit(GenerateRequest(prompt=prompt, seed=22)), timeout=180)
+    assert after.state is JobState.succeeded, after.error
+    for name in ("front", "gpu", "finalize"):
+        assert not re.search(rf"{job}.*\n(.*\n)?Traceback", cluster.log(name)), name
+
+
 def test_waiting_counts_a_queues_messages_over_priorities(
     dclient: Client, monkeypatch: pytest.MonkeyPatch
 ) -> None:

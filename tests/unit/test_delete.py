@@ -112,6 +112,20 @@ def test_an_asset_with_a_job_that_may_still_run_is_not_deleted(client: Client) -
     assert _rows(client, Job) == 0 and _rows(client, AssetVersion) == 0
 
 
+def test_delete_with_cancel_cancels_a_queued_job_at_once(client: Client) -> None:
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    part = client.manifest(v1.asset_id, 1).parts[0].part_id
+    jobs = [
+        client._insert_job(
+            EditRequest(asset_id=v1.asset_id, guidance=PartOps(remove=[part])), v1.version_id
+        )[0]
+        for _ in range(2)
+    ]
+    gone = client.delete_asset(v1.asset_id, cancel=True, timeout=0)
+    assert sorted(gone.canceled) == sorted(jobs) and gone.jobs == 2 and gone.versions == 1
+    assert _rows(client, Job) == 0 and _rows(client, Asset) == 0
+
+
 def test_unknown_and_malformed_asset_ids(client: Client) -> None:
     missing = uuid.uuid4()
     with pytest.raises(NotFound, match=f"asset {missing} does not exist"):
@@ -141,10 +155,134 @@ def test_cli_delete(home: Path, capsys: pytest.CaptureFixture[str]) -> None:
     v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
     assert main(["delete", str(v1.asset_id), "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == {
-        "asset_id": str(v1.asset_id), "name": "boxes", "versions": 1, "jobs": 0
+        "asset_id": str(v1.asset_id), "name": "boxes", "versions": 1, "jobs": 0, "canceled": []
     }  # fmt: skip
     assert main(["delete", str(v1.asset_id)]) == 2
     assert f"asset {v1.asset_id} does not exist" in capsys.readouterr().err
+
+
+def test_cli_delete_cancel(home: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    client = Client(Settings.from_env())
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    part = client.manifest(v1.asset_id, 1).parts[0].part_id
+    job, _ = client._insert_job(
+        EditRequest(asset_id=v1.asset_id, guidance=PartOps(remove=[part])), v1.version_id
+    )
+    assert main(["delete", str(v1.asset_id)]) == 2
+    assert "unfinished job" in capsys.readouterr().err
+    assert main(["delete", str(v1.asset_id), "--cancel", "--timeout", "5"]) == 0
+    out = capsys.readouterr().out
+    assert f"deleted asset {v1.asset_id} (boxes): 1 version(s), 1 job(s), 1 of them" in out
+    assert _rows(client, Asset) == 0 and _rows(client, Job, id=job) == 0
+    assert main(["delete", str(uuid.uuid4()), "--cancel", "--timeout", "-1"]) == 2
+    assert "timeout must be" in capsys.readouterr().err
+
+
+def _generating(client: Client, job: uuid.UUID, timeout: float = 60.0) -> None:
+    """Wait until the job has generated a part (its next generator call is running)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while (st := client.status(job)).stage != "generate" or st.progress == 0:
+        assert not st.state.finished, st
+        assert time.monotonic() < deadline, f"job {job} generated nothing: {st}"
+        time.sleep(0.01)
+
+
+def test_delete_with_cancel_stops_a_running_job_and_then_deletes(
+    client: Client, chair_ply: Path
+) -> None:
+    """A job generating (one part per call, 0.3 s a call) when the delete comes: canceled,
+    stopped at its next batch, then deleted with the asset; its run ends quietly."""
+    prompt = client.upload_prompt(chair_ply)
+    request = GenerateRequest(
+        prompt=prompt,
+        asset_name="busy",
+        generator="standin",
+        generator_config={"seconds_per_call": 0.3},
+        batch_size=1,
+    )
+    job = client.submit(request)
+    _generating(client, job)
+    with pytest.raises(Conflict, match="unfinished job"):
+        client.delete_asset(client.status(job).asset_id)  # type: ignore[arg-type]
+    asset = client.status(job).asset_id
+    assert asset is not None
+    gone = client.delete_asset(asset, cancel=True, timeout=60)
+    assert gone.canceled == [job] and gone.jobs == 1 and gone.versions == 0, gone
+    with pytest.raises(NotFound):
+        client.status(job)
+    assert _rows(client, Asset) == 0 and _rows(client, Part) == 0
+
+
+def test_delete_with_cancel_of_a_job_whose_worker_is_gone_deletes_nothing(
+    client: Client, chair_ply: Path
+) -> None:
+    """Planned, then its worker vanished: the cancel is noted, nobody stops the job, so the
+    delete ends at its timeout with a Conflict naming the job and `meshrag reap`, and
+    nothing is deleted; once the job stops, the delete goes through."""
+    from worker import service
+
+    prompt = client.upload_prompt(chair_ply)
+    job, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    assert service.plan(client.rt, job) == [0]
+    asset = client.status(job).asset_id
+    assert asset is not None
+    with pytest.raises(Conflict, match=f"job {job} of asset {asset} has not stopped 0.3 s.*reap"):
+        client.delete_asset(asset, cancel=True, timeout=0.3)
+    st = client.status(job)
+    assert st.state is JobState.running and client.asset(asset).asset_id == asset
+    assert _rows(client, Part, job_id=job) == 1
+    # the worker comes back and honours the cancel at its batch
+    assert service.generate_batch(client.rt, job, 0)["status"] == "canceled"
+    assert client.delete_asset(asset, cancel=True, timeout=0).canceled == []
+    assert _rows(client, Job) == 0
+
+
+def test_the_tasks_of_a_job_deleted_before_they_ran_do_nothing(client: Client) -> None:
+    """Queued, canceled at once and deleted with its asset before a worker took its plan:
+    the plan, a batch and the finalize that still arrive find it gone and stop."""
+    from worker import service
+
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    part = client.manifest(v1.asset_id, 1).parts[0].part_id
+    job, _ = client._insert_job(
+        EditRequest(asset_id=v1.asset_id, guidance=PartOps(remove=[part])), v1.version_id
+    )
+    assert client.delete_asset(v1.asset_id, cancel=True).canceled == [job]
+    assert service.plan(client.rt, job) is None
+    assert service.generate_batch(client.rt, job, 0)["status"] == "skipped"
+    assert service.finalize(client.rt, job) is None
+    assert _rows(client, Job) == 0 and _rows(client, Asset) == 0
+
+
+def test_delete_with_cancel_gives_up_at_its_deadline(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Jobs submitted as fast as they are canceled: the delete ends, as a Conflict."""
+    import time
+
+    from storage import repo
+
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    tries: list[float] = []
+
+    def busy(*_: object) -> None:
+        tries.append(time.monotonic())
+        raise Conflict(f"asset {asset} has 1 unfinished job(s)")
+
+    monkeypatch.setattr(repo, "delete_asset", busy)
+    with pytest.raises(Conflict, match="unfinished job"):
+        client.delete_asset(asset, cancel=True, timeout=0.2)
+    assert len(tries) >= 2 and tries[-1] - tries[0] < 5
+
+
+@pytest.mark.parametrize("timeout", [-1.0, float("nan"), float("inf")])
+def test_delete_timeout_must_be_seconds(client: Client, timeout: float) -> None:
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    with pytest.raises(InvalidRequest, match="timeout must be a number of seconds"):
+        client.delete_asset(asset, cancel=True, timeout=timeout)
+    assert client.asset(asset).head == 1
 
 
 @pytest.mark.parametrize("read", ["manifest", "export", "edit", "asset", "history"])
