@@ -1,23 +1,29 @@
 """The bare chord plus the fewest durable writes a job of meshrag's contract needs.
 
 Same shape, settings and queues as ``benchmarks.bare_chord`` (plan → chord(gen × batches)
-→ fin), and no computation, but each step keeps what the issue's contract keeps, in the
-fewest statements and commits it can be kept in, with raw psycopg (no ORM) and the
-project's own local blob store (content-addressed, flushed to disk before a row names a
-blob):
+→ fin), and no computation, but each step keeps what the issue's contract keeps, in as few
+round trips as it can, with raw psycopg (autocommit: each statement its own transaction,
+CTEs where one step writes several rows) and the project's own local blob store (content-
+addressed, flushed to disk before a row names a blob):
 
-* submit (``submit``, in the caller): the asset row and the queued job row, one commit,
+* submit (``submit``, in the caller): the asset row and the queued job row, one statement,
   then the first task;
-* plan: the job marked running, the prompt read, the segmentation blob written, one row
-  per part, one commit (status lives in the database; tasks go out after the commit);
-* gen: the batch's part rows locked, the segmentation read, the part meshes written,
-  the rows and the job's progress updated, one commit;
-* fin: the parts and their meshes read, the GLB and the manifest written, the version
-  row, the asset's head and the job's success, one commit.
+* plan: the job marked running (one statement: a UI sees it run), then the segmentation
+  blob written and one row per part with the job's next stage (one statement), then the
+  chord; what a step needs of the plan (blob key, part indices, asset) travels in the
+  task's arguments, not re-read;
+* gen: the segmentation read, the batch's part meshes written, their rows and the job's
+  progress updated (one statement);
+* fin: the segmentation and the meshes read (their keys from the header tasks' small
+  results), the GLB and the manifest written, the version, the asset's head and the job's
+  success (one statement).
 
-Blobs have the sizes of a real job's (``sizes``, from the meshrag job run just before it)
-and fresh random bytes, so no write is a re-write. What this chord costs over the bare
-one is the floor that durability puts under any implementation of the contract.
+Reading the prompt is not here: meshrag counts it as compute (its "load" stage). Blobs have
+the sizes of a real job's (``sizes``, from a meshrag job run before it), each made unique by
+its first 16 bytes (no write is a re-write; the rest is one random buffer made per process,
+since making bytes is not durability). What this chord costs over the bare one is the
+floor that durability, with meshrag's blob sizes and store, puts under any implementation
+of the contract.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ CREATE TABLE IF NOT EXISTS floor_versions (
 
 _conn: Any = None
 _store: Any = None
+_noise: bytes = b""
 
 
 def dsn(database_url: str) -> str:
@@ -67,13 +74,18 @@ def create_tables(database_url: str) -> None:
         c.execute(TABLES)
 
 
+def connect(database_url: str) -> Any:
+    """An autocommit connection: each statement is its own transaction (one round trip)."""
+    import psycopg
+
+    return psycopg.connect(dsn(database_url), autocommit=True)
+
+
 def _db() -> Any:
     """One connection per worker process, opened on first use (as meshrag's pool does)."""
     global _conn
     if _conn is None or _conn.closed:
-        import psycopg
-
-        _conn = psycopg.connect(dsn(os.environ["MESHRAG_DATABASE_URL"]))
+        _conn = connect(os.environ["MESHRAG_DATABASE_URL"])
     return _conn
 
 
@@ -86,107 +98,97 @@ def _blobs() -> Any:
     return _store
 
 
+def fresh(size: int) -> bytes:
+    """``size`` bytes no earlier blob has: 16 unique bytes, then this process's noise."""
+    global _noise
+    if len(_noise) < size:
+        _noise = os.urandom(max(size, 1 << 20))
+    return (uuid.uuid4().bytes + _noise)[: max(size, 16)]
+
+
 def submit(conn: Any, run: str, request: dict[str, Any]) -> None:
-    """The asset and the queued job, one commit, then the first task (the caller's step)."""
-    asset = uuid.uuid4()
-    with conn.transaction():
-        conn.execute("INSERT INTO floor_assets (id) VALUES (%s)", (asset,))
-        conn.execute(
-            "INSERT INTO floor_jobs (id, asset_id, status, request) VALUES (%s, %s, 'queued', %s)",
-            (uuid.UUID(run), asset, json.dumps(request)),
-        )
+    """The asset and the queued job, one statement, then the first task (the caller's)."""
+    conn.execute(
+        "WITH a AS (INSERT INTO floor_assets (id) VALUES (%s) RETURNING id) "
+        "INSERT INTO floor_jobs (id, asset_id, status, request) "
+        "SELECT %s, a.id, 'queued', %s FROM a",
+        (uuid.uuid4(), uuid.UUID(run), json.dumps(request)),
+    )
     app.send_task("floor.plan", args=[run], queue="floor_front", ignore_result=True)
 
 
 @app.task(name="floor.plan")
 def plan(run: str) -> dict[str, object]:
     conn, store = _db(), _blobs()
-    with conn.transaction():
-        (request,) = conn.execute(
-            "UPDATE floor_jobs SET status = 'running', stage = 'generate', "
-            "attempts = attempts + 1 WHERE id = %s RETURNING request",
-            (uuid.UUID(run),),
-        ).fetchone()
-        store.get(request["prompt"])
-        seg = store.put(os.urandom(request["sizes"]["seg"]), "application/x-npz")
-        parts = len(request["sizes"]["parts"])
-        size = request["batch_size"]
-        conn.execute(
-            "INSERT INTO floor_parts (job_id, idx, batch, status) "
-            "SELECT %s, i, i / %s, 'pending' FROM generate_series(0, %s - 1) AS i",
-            (uuid.UUID(run), size, parts),
-        )
-        conn.execute(
-            "UPDATE floor_jobs SET segmentation_key = %s WHERE id = %s", (seg.key, uuid.UUID(run))
-        )
-    batches = -(-parts // size)
-    chord([gen.si(run, b) for b in range(batches)])(fin.si(run))
-    return {"run": run, "batches": batches}
+    job = uuid.UUID(run)
+    request, asset = conn.execute(
+        "UPDATE floor_jobs SET status = 'running', stage = 'segment', "
+        "attempts = attempts + 1 WHERE id = %s RETURNING request, asset_id",
+        (job,),
+    ).fetchone()
+    sizes = request["sizes"]
+    seg = store.put(fresh(sizes["seg"]), "application/x-npz")
+    parts, size = len(sizes["parts"]), request["batch_size"]
+    conn.execute(
+        "WITH p AS (INSERT INTO floor_parts (job_id, idx, batch, status) "
+        "SELECT %s, i, i / %s, 'pending' FROM generate_series(0, %s - 1) AS i) "
+        "UPDATE floor_jobs SET segmentation_key = %s, stage = 'generate' WHERE id = %s",
+        (job, size, parts, seg.key, job),
+    )
+    batches = [list(range(b, min(b + size, parts))) for b in range(0, parts, size)]
+    header = [gen.si(run, seg.key, m, [sizes["parts"][i] for i in m], parts) for m in batches]
+    chord(header)(fin.s(run, seg.key, str(asset), sizes["glb"], sizes["manifest"]))
+    return {"run": run, "batches": len(batches)}
 
 
 @app.task(name="floor.gen")
-def gen(run: str, batch: int) -> dict[str, object]:
+def gen(
+    run: str, seg_key: str, members: list[int], sizes: list[int], parts: int
+) -> dict[str, object]:
     conn, store = _db(), _blobs()
     job = uuid.UUID(run)
-    with conn.transaction():
-        request, seg_key = conn.execute(
-            "SELECT request, segmentation_key FROM floor_jobs WHERE id = %s FOR UPDATE", (job,)
-        ).fetchone()
-        rows = conn.execute(
-            "SELECT idx FROM floor_parts WHERE job_id = %s AND batch = %s ORDER BY idx FOR UPDATE",
-            (job, batch),
-        ).fetchall()
-        store.get(seg_key)
-        sizes = request["sizes"]["parts"]
-        refs = store.put_many([(os.urandom(sizes[i]), "application/x-ply") for (i,) in rows])
-        conn.execute(
-            "UPDATE floor_parts AS p SET status = 'done', mesh_key = v.key "
-            "FROM (SELECT unnest(%s::int[]) AS idx, unnest(%s::text[]) AS key) AS v "
-            "WHERE p.job_id = %s AND p.idx = v.idx",
-            ([i for (i,) in rows], [r.key for r in refs], job),
-        )
-        conn.execute(
-            "UPDATE floor_jobs SET progress = (SELECT avg((status = 'done')::int) "
-            "FROM floor_parts WHERE job_id = %s) WHERE id = %s",
-            (job, job),
-        )
-    return {"run": run, "batch": batch, "status": "done", "parts": [r.key for r in refs]}
+    store.get(seg_key)
+    refs = store.put_many([(fresh(n), "application/x-ply") for n in sizes])
+    keys = [r.key for r in refs]
+    conn.execute(
+        "WITH p AS (UPDATE floor_parts AS p SET status = 'done', mesh_key = v.key "
+        "FROM (SELECT unnest(%s::int[]) AS idx, unnest(%s::text[]) AS key) AS v "
+        "WHERE p.job_id = %s AND p.idx = v.idx) "
+        "UPDATE floor_jobs SET progress = progress + %s WHERE id = %s",
+        (members, keys, job, len(members) / parts, job),
+    )
+    return {"status": "done", "parts": keys}
 
 
 @app.task(name="floor.fin")
-def fin(run: str) -> dict[str, object]:
+def fin(
+    results: list[dict[str, Any]], run: str, seg_key: str, asset: str, glb: int, manifest: int
+) -> dict[str, object]:
     conn, store = _db(), _blobs()
     job = uuid.UUID(run)
-    with conn.transaction():
-        request, seg_key, asset = conn.execute(
-            "SELECT request, segmentation_key, asset_id FROM floor_jobs WHERE id = %s FOR UPDATE",
-            (job,),
-        ).fetchone()
-        keys = conn.execute(
-            "SELECT mesh_key FROM floor_parts WHERE job_id = %s ORDER BY idx", (job,)
-        ).fetchall()
-        store.get(seg_key)
-        for (key,) in keys:
+    store.get(seg_key)
+    for result in results:
+        for key in result["parts"]:
             store.get(key)
-        sizes = request["sizes"]
-        glb, manifest = store.put_many(
-            [
-                (os.urandom(sizes["glb"]), "model/gltf-binary"),
-                (os.urandom(sizes["manifest"]), "application/json"),
-            ]
-        )
-        version = uuid.uuid4()
-        conn.execute(
-            "INSERT INTO floor_versions (id, asset_id, job_id, mesh_key, manifest_key) "
-            "VALUES (%s, %s, %s, %s, %s)",
-            (version, asset, job, glb.key, manifest.key),
-        )
-        conn.execute("UPDATE floor_assets SET head = %s WHERE id = %s", (version, asset))
-        finished = time.time()  # as meshrag's finished_at: written in the last transaction
-        conn.execute(
-            "UPDATE floor_jobs SET status = 'succeeded', progress = 1, result = %s, "
-            "finished_at = now() WHERE id = %s",
-            (json.dumps({"mesh": glb.key, "manifest": manifest.key}), job),
-        )
+    glb_ref, manifest_ref = store.put_many(
+        [(fresh(glb), "model/gltf-binary"), (fresh(manifest), "application/json")]
+    )
+    finished = time.time()  # as meshrag's finished_at: taken before the last statement
+    conn.execute(
+        "WITH v AS (INSERT INTO floor_versions (id, asset_id, job_id, mesh_key, manifest_key) "
+        "VALUES (%s, %s, %s, %s, %s) RETURNING id, asset_id), "
+        "a AS (UPDATE floor_assets SET head = v.id FROM v WHERE floor_assets.id = v.asset_id) "
+        "UPDATE floor_jobs SET status = 'succeeded', progress = 1, result = %s, "
+        "finished_at = now() WHERE id = %s",
+        (
+            uuid.uuid4(),
+            uuid.UUID(asset),
+            job,
+            glb_ref.key,
+            manifest_ref.key,
+            json.dumps({"mesh": glb_ref.key, "manifest": manifest_ref.key}),
+            job,
+        ),
+    )
     app.backend.client.set(f"floor:done:{run}", repr(finished), ex=3600)
     return {"run": run, "status": "succeeded"}

@@ -20,12 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import statistics
 import sys
 import tempfile
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -42,6 +44,7 @@ TASK_STAGES = {
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--warmup", type=int, default=5, help="runs of each side not counted")
     ap.add_argument("--prompt", type=Path, help="default: the procedural chair, 8192 points")
     ap.add_argument("--batch-size", type=int, default=8)
     args = ap.parse_args()
@@ -64,8 +67,6 @@ def main() -> int:
     with bench_env(tmp, 12, "bench") as env:
         env["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
         os.environ["BENCH_BROKER_URL"] = env["MESHRAG_BROKER_URL"]
-        import psycopg
-
         from benchmarks import floor_chord
 
         r = redis.Redis.from_url(env["MESHRAG_BROKER_URL"])
@@ -81,21 +82,31 @@ def main() -> int:
             cluster.wait_ready()
             from benchmarks.bare_chord import app as bare_app
 
-            floor_db = psycopg.connect(floor_chord.dsn(env["MESHRAG_DATABASE_URL"]))
+            floor_db = floor_chord.connect(env["MESHRAG_DATABASE_URL"])
 
             prompt = client.upload_prompt(prompt_path)
             ours: list[dict[str, float]] = []
             bare: list[float] = []
             floor: list[float] = []
-            batches = 0
-            print(f"prompt {prompt_path.name}; {args.runs} runs each, interleaved", file=sys.stderr)
-            for i in range(args.runs + 1):  # run 0 warms both sides up and is not counted
-                # Both sides: wall = from just before submit to the end timestamp the last task
-                # wrote (job.finished_at here, a Redis key for the two chords), so how fast the
-                # caller polls does not enter either number.
+            # what the chords copy from the last meshrag job: its batches, its blobs' sizes
+            shape: dict[str, Any] = {}
+
+            def end_of(key: str) -> float:
+                """The end timestamp a chord's last task wrote under ``key``."""
+                deadline = time.monotonic() + 300
+                while (done := r.get(key)) is None:
+                    if time.monotonic() > deadline:
+                        raise SystemExit(f"no {key} after 300 s: see the logs in {tmp / 'logs'}")
+                    time.sleep(0.05)
+                return float(done)
+
+            def run_ours(seed: int) -> dict[str, float]:
+                # Every side: wall = from just before submit to the end timestamp its last
+                # task wrote (job.finished_at here, a Redis key for the chords), so how fast
+                # the caller polls enters no number.
                 t0 = time.time()
                 job = client.submit(
-                    GenerateRequest(prompt=prompt, seed=i, batch_size=args.batch_size)
+                    GenerateRequest(prompt=prompt, seed=seed, batch_size=args.batch_size)
                 )
                 submit = time.time() - t0
                 st = client.wait(job, timeout=300, poll=0.1)
@@ -103,7 +114,17 @@ def main() -> int:
                     raise SystemExit(f"job failed: {st.error}")
                 wall = st.finished_at.timestamp() - t0
                 parts = st.result.parts  # a new seed each run: no blob is a re-write of the last
-                batches = -(-parts // args.batch_size)
+                manifest = json.loads(client.rt.blobs.get(st.result.manifest))
+                shape.update(
+                    parts=parts,
+                    batches=-(-parts // args.batch_size),
+                    sizes={
+                        "seg": manifest["segmentation"]["size"],
+                        "parts": [p["mesh"]["size"] for p in manifest["parts"]],
+                        "glb": st.result.mesh.size,
+                        "manifest": st.result.manifest.size,
+                    },
+                )
                 with client.rt.db.session() as s:
                     from storage import repo
 
@@ -112,7 +133,7 @@ def main() -> int:
                 # persistence, so it counts as overhead
                 compute = sum(v for k, v in st.result.stage_seconds.items() if k != "store")
                 in_tasks = sum(st.task_seconds.values())
-                row = {
+                return {
                     "wall": wall,
                     "compute": compute,
                     "overhead": wall - compute,
@@ -130,34 +151,53 @@ def main() -> int:
                     **st.result.stage_seconds,
                 }
 
+            def run_bare() -> float:
                 run = uuid.uuid4().hex
                 t0 = time.time()
                 bare_app.send_task(
-                    "bare.plan", args=[run, batches], queue="bench_front", ignore_result=True
+                    "bare.plan",
+                    args=[run, shape["batches"]],
+                    queue="bench_front",
+                    ignore_result=True,
                 )
-                while (done := r.get(f"bare:done:{run}")) is None:
-                    time.sleep(0.1)
-                bare_wall = float(done) - t0
+                return end_of(f"bare:done:{run}") - t0
 
-                # the floor chord writes blobs of this job's sizes (read outside its clock)
-                manifest = json.loads(client.rt.blobs.get(st.result.manifest))
-                sizes = {
-                    "seg": manifest["segmentation"]["size"],
-                    "parts": [p["mesh"]["size"] for p in manifest["parts"]],
-                    "glb": st.result.mesh.size,
-                    "manifest": st.result.manifest.size,
+            def run_floor() -> float:
+                request = {
+                    "prompt": prompt.blob.key,
+                    "sizes": shape["sizes"],
+                    "batch_size": args.batch_size,
                 }
-                request = {"prompt": prompt.blob.key, "sizes": sizes, "batch_size": args.batch_size}
                 run = str(uuid.uuid4())
                 t0 = time.time()
                 floor_chord.submit(floor_db, run, request)
-                while (done := r.get(f"floor:done:{run}")) is None:
-                    time.sleep(0.1)
-                floor_wall = float(done) - t0
-                if i > 0:
-                    ours.append(row)
-                    bare.append(bare_wall)
-                    floor.append(floor_wall)
+                return end_of(f"floor:done:{run}") - t0
+
+            print(
+                f"prompt {prompt_path.name}; {args.warmup} warm-up runs, then {args.runs} runs "
+                "of each side, in a shuffled order per run",
+                file=sys.stderr,
+            )
+            order = random.Random(0)
+            for i in range(args.warmup + args.runs):
+                # warm-up runs (not counted) load the workers and let psycopg prepare its
+                # statements (after 5 uses); meshrag's job goes first there, for its shape
+                sides = ["ours", "bare", "floor"]
+                if i >= args.warmup:
+                    order.shuffle(sides)
+                got: dict[str, Any] = {}
+                for side in sides:
+                    if side == "ours":
+                        got[side] = run_ours(i)
+                    elif side == "bare":
+                        got[side] = run_bare()
+                    else:
+                        got[side] = run_floor()
+                if i >= args.warmup:
+                    ours.append(got["ours"])
+                    bare.append(got["bare"])
+                    floor.append(got["floor"])
+            parts, batches = shape["parts"], shape["batches"]
 
             med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
             print(f"\nparts {parts}, batches {batches} (batch size {args.batch_size})")
@@ -203,11 +243,24 @@ def main() -> int:
                 f"   {floor_med / bare_med:6.2f}x bare   (bare + the fewest durable writes)"
             )
             print(f"  our overhead / floor         {med['overhead'] / floor_med:8.2f}x")
+            per_run = [
+                (o["overhead"] / b, f / b, o["overhead"] / f)
+                for o, b, f in zip(ours, bare, floor, strict=True)
+            ]
+            ob, fb, of = (_spread([r[k] for r in per_run]) for k in range(3))
+            print("  the same ratios per run, median [quartiles]:")
+            print(f"    overhead / bare {ob}; floor / bare {fb}; overhead / floor {of}")
             print("  target: overhead within 2x of the bare chord")
             floor_db.close()
             return 0
         finally:
             cluster.stop_all()
+
+
+def _spread(values: list[float]) -> str:
+    """``median [q1, q3]`` of ``values``."""
+    q1, q2, q3 = statistics.quantiles(values, n=4) if len(values) > 1 else values * 3
+    return f"{q2:.2f}x [{q1:.2f}, {q3:.2f}]"
 
 
 if __name__ == "__main__":

@@ -337,6 +337,18 @@ def delete_asset(session: Session, asset_id: uuid.UUID) -> AssetDeleted:
     )
 
 
+def rename_asset(
+    session: Session, asset_id: uuid.UUID, name: str | None
+) -> tuple[Asset, int | None]:
+    """Give the asset ``name`` (None: no name), in this transaction; returns it with its
+    head version's number. NotFound for an unknown asset. Its versions keep theirs: a
+    manifest names no asset by name."""
+    asset = _lock_asset(session, asset_id)
+    asset.name = name
+    session.flush()
+    return asset_with_head(session, asset_id)
+
+
 def unfinished_jobs(session: Session, asset_id: uuid.UUID) -> list[uuid.UUID]:
     """The asset's queued and running jobs' ids, in id order."""
     stmt = (

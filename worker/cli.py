@@ -609,6 +609,17 @@ def cmd_delete(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_rename(args: argparse.Namespace) -> int:
+    if args.no_name == (args.name is not None):
+        raise InvalidRequest("give either the new name or --no-name (to clear it)")
+    info = _client(Settings.from_env()).rename_asset(args.asset, args.name)
+    if args.json:
+        print(info.model_dump_json())
+    else:
+        print(f"asset {info.asset_id} is now " + (repr(info.name) if info.name else "unnamed"))
+    return 0
+
+
 def cmd_diff(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
     d = client.diff(args.asset, args.a, args.b)
@@ -1137,6 +1148,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="only the assets of this name")
     _page_options(p, "asset")
     p.set_defaults(func=cmd_assets)
+
+    p = sub.add_parser("rename", help="give an asset a new name (its versions are unchanged)")
+    p.add_argument("asset")
+    p.add_argument("name", nargs="?", help="the new name")
+    p.add_argument("--no-name", action="store_true", help="clear the name instead")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.set_defaults(func=cmd_rename)
 
     p = sub.add_parser("import", help="make a mesh file version 1 of a new asset")
     p.add_argument("mesh", help="GLB/glTF (one part per mesh node), OBJ, PLY, STL or OFF")

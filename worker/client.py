@@ -821,6 +821,19 @@ class Client:
                     ) from None
 
     @_answers
+    def rename_asset(self, asset_id: uuid.UUID | str, name: str | None) -> AssetInfo:
+        """Give the asset a new name (None: no name; names need not be unique), checked as
+        a request's ``asset_name`` is. Its versions, jobs and blobs are unchanged."""
+        from schemas.fields import AssetName
+        from worker.history import checked_field
+
+        aid = parse_id(asset_id, "asset")
+        if name is not None:
+            name = checked_field(AssetName, name, "the asset name")
+        with self.rt.db.session() as s:
+            return _asset_info(*repo.rename_asset(s, aid, name))
+
+    @_answers
     def history(self, asset_id: uuid.UUID | str) -> list[VersionInfo]:
         """Every version by number: parent, job, time, message, parts, faces, blobs."""
         from worker import history

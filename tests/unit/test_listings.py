@@ -291,3 +291,36 @@ def test_cli_listings_print_each_rows_cursor(
     (job,) = json.loads(capsys.readouterr().out)
     assert cli.main(["jobs", "--json", "--before", job["cursor"]]) == 0
     assert len(json.loads(capsys.readouterr().out)) == 1  # 3 jobs, less the deleted asset's
+
+
+def test_rename_an_asset(client: Client, capsys: pytest.CaptureFixture[str]) -> None:
+    """A new name (checked as a request's), found by it in the listing; its versions and
+    their manifests are unchanged; None clears it; an unknown asset is NotFound."""
+    from tests.unit.scenes import two_boxes_obj
+
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    before = client.manifest(v1.asset_id, 1)
+    info = client.rename_asset(str(v1.asset_id), "crate")
+    assert (info.asset_id, info.name, info.head) == (v1.asset_id, "crate", 1)
+    assert [a.asset_id for a in client.assets(name="crate")] == [v1.asset_id]
+    assert client.assets(name="boxes") == []
+    assert client.manifest(v1.asset_id, 1) == before
+    assert [v.number for v in client.history(v1.asset_id)] == [1]
+    for bad in ("", "x" * 10_000, "a\x00b"):
+        with pytest.raises(InvalidRequest, match="the asset name"):
+            client.rename_asset(v1.asset_id, bad)
+    assert client.asset(v1.asset_id).name == "crate"
+    assert client.rename_asset(v1.asset_id, None).name is None
+    missing = uuid.uuid4()
+    with pytest.raises(NotFound, match=f"asset {missing} does not exist"):
+        client.rename_asset(missing, "x")
+
+    assert cli.main(["rename", str(v1.asset_id), "chair", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["name"], out["head"]) == ("chair", 1)
+    assert cli.main(["rename", str(v1.asset_id), "--no-name"]) == 0
+    assert capsys.readouterr().out.strip() == f"asset {v1.asset_id} is now unnamed"
+    for argv in (["rename", str(v1.asset_id)], ["rename", str(v1.asset_id), "x", "--no-name"]):
+        assert cli.main(argv) == 2
+        assert "either the new name or --no-name" in capsys.readouterr().err
+    assert client.asset(v1.asset_id).name is None
