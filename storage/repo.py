@@ -1142,6 +1142,7 @@ def assets_page(
     session: Session,
     *,
     name: str | None = None,
+    has_head: bool | None = None,
     limit: int = 50,
     before: Before = None,
 ) -> Select[Asset, int]:
@@ -1152,6 +1153,9 @@ def assets_page(
         .order_by(Asset.created_at.desc(), Asset.id.desc())
         .limit(limit)
     )
+    if has_head is not None:
+        head = Asset.head_version_id
+        stmt = stmt.where(head.is_not(None) if has_head else head.is_(None))
     return stmt if name is None else stmt.where(Asset.name == name)
 
 
@@ -1159,12 +1163,15 @@ def list_assets(
     session: Session,
     *,
     name: str | None = None,
+    has_head: bool | None = None,
     limit: int = 50,
     before: Before = None,
 ) -> list[tuple[Asset, int | None]]:
     """Assets newest first, with their head version's number (None: no version yet), up
-    to ``limit``; with ``name``, only the assets of that name; after asset ``before``."""
-    stmt = assets_page(session, name=name, limit=limit, before=before)
+    to ``limit``; with ``name``, only the assets of that name; with ``has_head``, only
+    those with a version (True) or without one (False: a first job still running, or
+    failed); after asset ``before``."""
+    stmt = assets_page(session, name=name, has_head=has_head, limit=limit, before=before)
     return [(a, n) for a, n in session.execute(stmt).all()]
 
 

@@ -559,7 +559,9 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
 def cmd_assets(args: argparse.Namespace) -> int:
     client = _client(Settings.from_env())
-    rows = client.assets(name=args.name, limit=args.limit, before=args.before)
+    rows = client.assets(
+        name=args.name, has_head=args.has_head, limit=args.limit, before=args.before
+    )
 
     def line(r: Any) -> str:
         head = "-" if r.head is None else str(r.head)
@@ -1146,6 +1148,21 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("assets", help="assets newest first, with their head version")
     p.add_argument("--name", help="only the assets of this name")
+    heads = p.add_mutually_exclusive_group()
+    heads.add_argument(
+        "--has-head",
+        dest="has_head",
+        action="store_const",
+        const=True,
+        help="only assets with a version",
+    )
+    heads.add_argument(
+        "--no-head",
+        dest="has_head",
+        action="store_const",
+        const=False,
+        help="only assets without one (a first job running, or failed)",
+    )
     _page_options(p, "asset")
     p.set_defaults(func=cmd_assets)
 

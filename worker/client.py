@@ -677,12 +677,15 @@ class Client:
         self,
         *,
         name: str | None = None,
+        has_head: bool | None = None,
         limit: int = 50,
         before: uuid.UUID | str | None = None,
     ) -> list[AssetInfo]:
         """Assets newest first, up to ``limit`` (1–1000), each with its head version's
-        number; with ``name``, those of that name (names need not be unique). The next
-        page: ``before`` = the last asset's ``cursor`` (or its id, while it exists)."""
+        number; with ``name``, those of that name (names need not be unique); with
+        ``has_head``, only those with a version (True: a gallery) or only those without
+        (False: a first job still running, or failed, which left the asset empty). The
+        next page: ``before`` = the last asset's ``cursor`` (or its id, while it exists)."""
         from schemas.fields import AssetName
         from worker.history import checked_field
 
@@ -690,7 +693,9 @@ class Client:
             name = checked_field(AssetName, name, "the asset name")
         after = _page_start(before, "asset")
         with self.rt.db.session() as s:
-            rows = repo.list_assets(s, name=name, limit=_page_size(limit), before=after)
+            rows = repo.list_assets(
+                s, name=name, has_head=has_head, limit=_page_size(limit), before=after
+            )
             return [_asset_info(a, head) for a, head in rows]
 
     def wait(self, job_id: uuid.UUID | str, timeout: float = 600.0, poll: float = 0.5) -> JobStatus:

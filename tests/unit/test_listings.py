@@ -324,3 +324,37 @@ def test_rename_an_asset(client: Client, capsys: pytest.CaptureFixture[str]) -> 
         assert cli.main(argv) == 2
         assert "either the new name or --no-name" in capsys.readouterr().err
     assert client.asset(v1.asset_id).name is None
+
+
+def test_assets_with_or_without_a_head(client: Client, capsys: pytest.CaptureFixture[str]) -> None:
+    """A gallery lists the assets that have a version; the empty ones (a first job queued,
+    running or failed) are listed apart; pages, by id or cursor, keep the filter."""
+    from tests.unit.scenes import two_boxes_obj
+
+    ids = _rows(client, 7, 1)  # queued first jobs: no version yet
+    made = [client.import_mesh(two_boxes_obj(), filename=f"b{i}.obj").asset_id for i in range(5)]
+    assert {a.asset_id for a in client.assets(limit=1000)} == {*ids, *made}
+
+    def ids_of(has_head: bool) -> Any:
+        return lambda **k: [a.asset_id for a in client.assets(has_head=has_head, **k)]
+
+    assert _pages(ids_of(True), 2) == [made[::-1][:2], made[::-1][2:4], made[::-1][4:]]
+    first = client.assets(has_head=True, limit=2)
+    after = client.assets(has_head=True, limit=2, before=first[-1].cursor)
+    assert [a.asset_id for a in after] == made[::-1][2:4]
+    empty = [a for page in _pages(ids_of(False), 3) for a in page]
+    assert sorted(empty) == sorted(ids) and len(empty) == len(ids)
+    assert [a.asset_id for a in client.assets(name="chair", has_head=False)] == [
+        a.asset_id for a in client.assets(name="chair")
+    ]
+    assert client.assets(name="chair", has_head=True) == []
+
+    assert cli.main(["assets", "--has-head", "--json"]) == 0
+    assert [a["asset_id"] for a in json.loads(capsys.readouterr().out)] == [
+        str(a) for a in made[::-1]
+    ]
+    assert cli.main(["assets", "--no-head", "--json"]) == 0
+    assert {a["head"] for a in json.loads(capsys.readouterr().out)} == {None}
+    with pytest.raises(SystemExit):
+        cli.main(["assets", "--has-head", "--no-head"])
+    assert "not allowed with argument" in capsys.readouterr().err
