@@ -597,8 +597,11 @@ def cmd_revert(args: argparse.Namespace) -> int:
 
 
 def cmd_delete(args: argparse.Namespace) -> int:
+    if args.timeout is not None and not args.cancel:
+        raise InvalidRequest("--timeout is how long --cancel waits: give both, or neither")
     client = _client(Settings.from_env())
-    gone = client.delete_asset(args.asset, cancel=args.cancel, timeout=args.timeout)
+    timeout = 60.0 if args.timeout is None else args.timeout
+    gone = client.delete_asset(args.asset, cancel=args.cancel, timeout=timeout)
     if args.json:
         print(gone.model_dump_json())
     else:
@@ -1207,7 +1210,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--timeout",
         type=float,
-        default=60.0,
         help="with --cancel: seconds to wait for the jobs to stop (default 60)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON line")

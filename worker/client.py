@@ -643,7 +643,7 @@ class Client:
         (a lock: a migration, an ALTER) is canceled, as Unavailable."""
         with self.rt.db.session() as s:
             if within_s is not None and s.get_bind().dialect.name == "postgresql":
-                ms = str(max(1, round(1000 * within_s)))
+                ms = str(max(1, min(MAX_STATEMENT_TIMEOUT_MS, round(1000 * within_s))))
                 s.execute(text("SELECT set_config('statement_timeout', :ms, true)"), {"ms": ms})
             return _job_status(repo.get_job(s, jid))
 
@@ -779,16 +779,25 @@ class Client:
         Its blobs stay until :meth:`collect_garbage` (``meshrag gc``) finds nothing else
         refers to them (another asset holding the same bytes keeps them).
 
-        With ``cancel``, the asset's queued and running jobs are canceled first (a queued
-        one at once, a running one at its worker's next stage or batch) and waited for, up
-        to ``timeout`` seconds in all, then the asset is deleted; a job submitted
-        meanwhile is canceled too. A job that has not stopped by then (its worker is gone:
-        ``meshrag reap`` ends it) is a Conflict, and nothing is deleted (the jobs stay
-        canceled). The result's ``canceled`` lists the jobs this call canceled."""
+        With ``cancel``, the asset's queued and running jobs are asked to stop first (a
+        queued one ends at once, a running one at its worker's next stage or batch, an
+        embedded one whose process on this host has ended at once) and waited for, up to
+        ``timeout`` seconds in all, then the asset is deleted; a job submitted meanwhile
+        is asked to stop too. A job still running at the deadline (its worker is gone:
+        ``meshrag reap`` ends it once it has not moved for its stale time) is a Conflict
+        naming it: nothing is deleted, and the jobs asked to stop stay so (they end
+        canceled). The result's ``canceled`` lists the asset's jobs that ended canceled
+        while this call waited (a job that finished otherwise meanwhile is not in it)."""
         aid = parse_id(asset_id, "asset")
+        if not cancel:
+            with self.rt.db.session() as s:
+                return repo.delete_asset(s, aid)
         if not 0 <= timeout < float("inf"):
             raise InvalidRequest(f"timeout must be a number of seconds >= 0, got {timeout}")
-        deadline = time.monotonic() + timeout
+        from worker.service import orphaned
+
+        start = time.monotonic()
+        deadline = start + timeout
         canceled: list[uuid.UUID] = []
         rounds = 0
         while True:
@@ -797,12 +806,13 @@ class Client:
                     gone = repo.delete_asset(s, aid)
                 return gone.model_copy(update={"canceled": canceled})
             except Conflict:
-                # past the deadline, jobs submitted faster than they are canceled: give up
-                if not cancel or (rounds > 0 and time.monotonic() > deadline):
-                    raise
+                # past the deadline, jobs submitted faster than they are stopped: give up
+                if rounds > 0 and time.monotonic() > deadline:
+                    raise _not_stopped(aid, None, time.monotonic() - start, canceled) from None
             rounds += 1
             with self.rt.db.session() as s:
                 pending = repo.unfinished_jobs(s, aid)
+                lost = orphaned(s) if pending else {}
             if not pending:  # they finished between the two reads: delete again, soon
                 time.sleep(0.05)
             for job in pending:
@@ -811,19 +821,17 @@ class Client:
                         repo.request_cancel(s, job)
                     except NotFound:  # it finished and went meanwhile
                         continue
-                if job not in canceled:
-                    canceled.append(job)
+                    if job in lost:  # its process has ended: nothing else would stop it
+                        repo.cancel_job(s, job)
             for job in pending:
                 try:
-                    self.wait(job, timeout=max(0.0, deadline - time.monotonic()))
+                    st = self.wait(job, timeout=max(0.0, deadline - time.monotonic()))
                 except NotFound:
                     continue
                 except TimeoutError:
-                    raise Conflict(
-                        f"job {job} of asset {aid} has not stopped {timeout:g} s after its "
-                        "cancel (a running job stops at its worker's next stage or batch; "
-                        "one whose worker is gone ends at `meshrag reap`); nothing deleted"
-                    ) from None
+                    raise _not_stopped(aid, job, time.monotonic() - start, canceled) from None
+                if st.state is JobState.canceled and job not in canceled:
+                    canceled.append(job)
 
     @_answers
     def rename_asset(self, asset_id: uuid.UUID | str, name: str | None) -> AssetInfo:
@@ -933,6 +941,32 @@ def _job_status(job: Any) -> JobStatus:
         created_at=as_utc(job.created_at),
         updated_at=as_utc(job.updated_at),
         finished_at=as_utc(job.finished_at) if job.finished_at else None,
+    )
+
+
+#: PostgreSQL's largest statement_timeout (an int of milliseconds, about 24.8 days)
+MAX_STATEMENT_TIMEOUT_MS = 2**31 - 1
+
+
+def _not_stopped(
+    asset_id: uuid.UUID, job: uuid.UUID | None, waited: float, canceled: list[uuid.UUID]
+) -> Conflict:
+    """Why ``delete_asset(cancel=True)`` deleted nothing: ``job`` still runs (None: jobs
+    kept being submitted) ``waited`` seconds on; ``canceled``: the jobs that ended."""
+    if job is not None:
+        what = f"job {job} of asset {asset_id} is still running {waited:.1f} s after it was "
+    else:
+        what = f"jobs of asset {asset_id} were still being submitted {waited:.1f} s after the "
+    what += "asked to stop" if job is not None else "first was asked to stop"
+    ended = ""
+    if canceled:
+        shown = ", ".join(str(j) for j in canceled[:5]) + (" …" if len(canceled) > 5 else "")
+        ended = f"; {len(canceled)} of its jobs ended canceled meanwhile ({shown})"
+    return Conflict(
+        f"{what}: nothing deleted{ended}. A running job stops at its worker's next stage or "
+        "batch and then ends canceled; one whose worker is gone is ended by `meshrag reap` "
+        "once it has not moved for MESHRAG_STALE_AFTER_S (sooner with --stale-after). "
+        "Then delete again"
     )
 
 

@@ -293,6 +293,29 @@ def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
     assert client.status(jid).stage == "segment"  # and it reads again once the lock goes
 
 
+def test_a_wait_of_weeks_is_read_within_postgres_statement_timeout(
+    own_pg_url: str, tmp_path: Any
+) -> None:
+    """A read bounded by what is left of a very long wait (a delete with --timeout 1e7)
+    sets a statement_timeout PostgreSQL takes (at most 2^31-1 ms), not a DataError."""
+    from storage import repo
+    from worker.client import Client
+    from worker.config import Settings
+
+    client = Client(
+        Settings.from_env({"MESHRAG_HOME": str(tmp_path), "MESHRAG_DATABASE_URL": own_pg_url})
+    )
+    with client.rt.db.session() as s:
+        job, _ = repo.create_job(
+            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=0
+        )
+        jid = job.id
+    try:
+        assert client._status(jid, within_s=1e7).state.value == "queued"
+    finally:
+        client.rt.db.dispose()
+
+
 def test_an_asset_is_deleted_on_postgres_and_a_submit_racing_the_delete_is_not_found(
     own_pg_url: str, tmp_path: Any, chair_ply: Any
 ) -> None:

@@ -482,6 +482,13 @@ def test_delete_with_cancel_stops_a_distributed_job_first(
         dclient.status(job)
     after = dclient.wait(dclient.submit(GenerateRequest(prompt=prompt, seed=22)), timeout=180)
     assert after.state is JobState.succeeded, after.error
+    # its finalize, before or after the delete, ends skipped (it used to fail a job gone)
+    ended = rf"meshrag.finalize\[{job}\.finalize\.[0-9a-f]+\] succeeded in .*'status': '(\w+)'"
+    deadline = time.monotonic() + 60
+    while not (found := re.search(ended, cluster.log("finalize"))):
+        assert time.monotonic() < deadline, cluster.log("finalize")[-3000:]
+        time.sleep(0.1)
+    assert found.group(1) == "skipped", found.group(0)
     for name in ("front", "gpu", "finalize"):
         assert not re.search(rf"{job}.*\n(.*\n)?Traceback", cluster.log(name)), name
 

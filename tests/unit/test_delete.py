@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import uuid
 from pathlib import Path
+from typing import Any
 
 import pytest
 import trimesh
@@ -20,6 +21,7 @@ from schemas import (
     JobState,
     NotFound,
     PartOps,
+    VersionInfo,
 )
 from storage.blobs import LocalBlobStore
 from storage.models import Asset, AssetVersion, Job, Part
@@ -176,6 +178,8 @@ def test_cli_delete_cancel(home: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert _rows(client, Asset) == 0 and _rows(client, Job, id=job) == 0
     assert main(["delete", str(uuid.uuid4()), "--cancel", "--timeout", "-1"]) == 2
     assert "timeout must be" in capsys.readouterr().err
+    assert main(["delete", str(uuid.uuid4()), "--timeout", "5"]) == 2
+    assert "--timeout is how long --cancel waits" in capsys.readouterr().err
 
 
 def _generating(client: Client, job: uuid.UUID, timeout: float = 60.0) -> None:
@@ -228,7 +232,11 @@ def test_delete_with_cancel_of_a_job_whose_worker_is_gone_deletes_nothing(
     assert service.plan(client.rt, job) == [0]
     asset = client.status(job).asset_id
     assert asset is not None
-    with pytest.raises(Conflict, match=f"job {job} of asset {asset} has not stopped 0.3 s.*reap"):
+    with pytest.raises(
+        Conflict,
+        match=f"job {job} of asset {asset} is still running 0.[3-9] s after it was asked to "
+        "stop: nothing deleted. .*`meshrag reap`",
+    ):
         client.delete_asset(asset, cancel=True, timeout=0.3)
     st = client.status(job)
     assert st.state is JobState.running and client.asset(asset).asset_id == asset
@@ -272,9 +280,92 @@ def test_delete_with_cancel_gives_up_at_its_deadline(
         raise Conflict(f"asset {asset} has 1 unfinished job(s)")
 
     monkeypatch.setattr(repo, "delete_asset", busy)
-    with pytest.raises(Conflict, match="unfinished job"):
+    with pytest.raises(Conflict, match=f"jobs of asset {asset} were still being submitted"):
         client.delete_asset(asset, cancel=True, timeout=0.2)
     assert len(tries) >= 2 and tries[-1] - tries[0] < 5
+
+
+def _queued_edit(client: Client, v1: VersionInfo) -> uuid.UUID:
+    """An edit of ``v1`` inserted, not dispatched: queued."""
+    part = client.manifest(v1.asset_id, 1).parts[0].part_id
+    request = EditRequest(asset_id=v1.asset_id, guidance=PartOps(remove=[part]))
+    return client._insert_job(request, v1.version_id)[0]
+
+
+def test_delete_with_cancel_also_stops_a_job_submitted_while_it_waits(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    first = _queued_edit(client, v1)
+    late: list[uuid.UUID] = []
+    wait = client.wait
+
+    def wait_then_submit(job: uuid.UUID, timeout: float = 600.0) -> object:
+        if not late:  # another request submits an edit while the delete waits
+            late.append(_queued_edit(client, v1))
+        return wait(job, timeout=timeout)
+
+    monkeypatch.setattr(client, "wait", wait_then_submit)
+    gone = client.delete_asset(v1.asset_id, cancel=True, timeout=10)
+    assert gone.canceled == [first, *late] and gone.jobs == 2, gone
+    assert _rows(client, Job) == 0
+
+
+def test_delete_with_cancel_lists_only_the_jobs_that_ended_canceled(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A job that ended on its own (here: failed) just before the cancel reached it is
+    deleted with the asset but not reported as canceled."""
+    from schemas import ErrorCode, ErrorInfo
+    from storage import repo
+
+    v1 = client.import_mesh(two_boxes_obj(), filename="boxes.obj")
+    failed, stopped = _queued_edit(client, v1), _queued_edit(client, v1)
+    request_cancel = repo.request_cancel
+
+    def failed_first(s: Any, job: uuid.UUID) -> str:
+        if job == failed:
+            repo.fail_job(s, job, ErrorInfo(code=ErrorCode.internal, message="it broke"))
+        return request_cancel(s, job)
+
+    monkeypatch.setattr(repo, "request_cancel", failed_first)
+    gone = client.delete_asset(v1.asset_id, cancel=True, timeout=10)
+    assert gone.canceled == [stopped] and gone.jobs == 2, gone
+
+
+def test_delete_with_cancel_ends_an_embedded_job_whose_process_ended(
+    client: Client, chair_ply: Path
+) -> None:
+    """Running in a process on this host that has exited (an orphan): nothing would stop
+    it, so the delete cancels it at once instead of waiting for its timeout."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from sqlalchemy import update
+
+    from worker import processes, service
+
+    prompt = client.upload_prompt(chair_ply)
+    job, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    assert service.plan(client.rt, job) == [0]
+    ended = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    _, _, namespace, _ = processes.this_runner().split(":")
+    runner = f"{processes.this_host()}:{int(ended.stdout)}:{namespace}:"
+    assert processes.runner_alive(runner) is False and int(ended.stdout) != os.getpid()
+    with client.rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == job).values(runner=runner))
+    asset = client.status(job).asset_id
+    assert asset is not None
+    t0 = time.monotonic()
+    gone = client.delete_asset(asset, cancel=True, timeout=30)
+    assert gone.canceled == [job] and time.monotonic() - t0 < 10
 
 
 @pytest.mark.parametrize("timeout", [-1.0, float("nan"), float("inf")])
