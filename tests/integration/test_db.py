@@ -252,15 +252,8 @@ def test_a_database_that_does_not_exist_is_a_configuration_error_not_unavailable
     assert isinstance(refused.value, MeshragError)
 
 
-def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
-    own_pg_url: str, tmp_path: Any
-) -> None:
-    """A migration (ALTER TABLE jobs) holds the table: a web request's `wait` or
-    `events` still ends at its timeout, as TimeoutError or Unavailable (503), instead of
-    blocking until the lock goes."""
-    import threading
-
-    from schemas import Unavailable
+def _client_with_a_job(own_pg_url: str, tmp_path: Any) -> tuple[Any, Any]:
+    """A client on the test's own PostgreSQL database, and a queued job with no asset."""
     from storage import repo
     from worker.client import Client
     from worker.config import Settings
@@ -272,7 +265,22 @@ def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
         job, _ = repo.create_job(
             s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=0
         )
-        jid = job.id
+        return client, job.id
+
+
+def test_a_wait_keeps_its_timeout_while_the_jobs_table_is_locked(
+    own_pg_url: str, tmp_path: Any
+) -> None:
+    """A migration (ALTER TABLE jobs) holds the table: a web request's `wait` or
+    `events` still ends at its timeout, as TimeoutError or Unavailable (503), instead of
+    blocking until the lock goes."""
+    import threading
+
+    from schemas import Unavailable
+    from storage import repo
+
+    client, jid = _client_with_a_job(own_pg_url, tmp_path)
+    with client.rt.db.session() as s:
         repo.start_stage(s, jid, "segment")
     locker = create_engine(own_pg_url)
     conn = locker.connect()
@@ -298,18 +306,7 @@ def test_a_wait_of_weeks_is_read_within_postgres_statement_timeout(
 ) -> None:
     """A read bounded by what is left of a very long wait (a delete with --timeout 1e7)
     sets a statement_timeout PostgreSQL takes (at most 2^31-1 ms), not a DataError."""
-    from storage import repo
-    from worker.client import Client
-    from worker.config import Settings
-
-    client = Client(
-        Settings.from_env({"MESHRAG_HOME": str(tmp_path), "MESHRAG_DATABASE_URL": own_pg_url})
-    )
-    with client.rt.db.session() as s:
-        job, _ = repo.create_job(
-            s, request={}, request_hash="h", asset_id=None, idempotency_key=None, priority=0
-        )
-        jid = job.id
+    client, jid = _client_with_a_job(own_pg_url, tmp_path)
     try:
         assert client._status(jid, within_s=1e7).state.value == "queued"
     finally:
