@@ -246,8 +246,10 @@ def _run_here(
                 return 130
             return _stop_job(client, job_id, noun)
     if st.state is not JobState.succeeded or st.result is None:
-        msg = st.error.message if st.error else st.state.value
-        print(f"meshrag: {noun} {job_id} {st.state.value}: {msg}", file=sys.stderr)
+        # a canceled job has no error: its state says it all (another client asked it to
+        # stop, or deleted its asset with --cancel)
+        msg = f": {st.error.message}" if st.error else ""
+        print(f"meshrag: {noun} {job_id} {st.state.value}{msg}", file=sys.stderr)
         if args.json:  # the error as `status --json` gives it: code, message, stage
             error = st.error.model_dump(mode="json") if st.error else None
             print(json.dumps({"job": str(job_id), "state": st.state.value, "error": error}))

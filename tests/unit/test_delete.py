@@ -421,3 +421,35 @@ def test_reads_that_race_a_delete_see_the_asset_whole_or_not_found(
     finally:
         event.remove(engine, "after_cursor_execute", after_first)
     assert len(deleted) == 2 and isinstance(deleted[1], AssetDeleted), deleted
+
+
+def test_a_generate_whose_asset_is_deleted_meanwhile_says_canceled(
+    home: Path, chair_ply: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`meshrag generate` following its job while another client deletes the asset with
+    --cancel: it exits 1 with one line saying the job was canceled (no error to repeat)."""
+    import threading
+
+    client = Client(Settings.from_env())
+    gone: list[AssetDeleted] = []
+    done = threading.Event()
+
+    def delete_when_generating() -> None:
+        while not done.is_set():
+            jobs = client.jobs()
+            if jobs and jobs[0].progress > 0 and jobs[0].asset_id is not None:
+                gone.append(client.delete_asset(jobs[0].asset_id, cancel=True, timeout=60))
+                return
+            done.wait(0.01)
+
+    other = threading.Thread(target=delete_when_generating)
+    other.start()
+    argv = ["generate", str(chair_ply), "--generator", "standin", "--batch-size", "1"]
+    try:
+        code = main([*argv, "--quiet"])
+    finally:
+        done.set()
+        other.join()
+    assert code == 1 and len(gone) == 1 and len(gone[0].canceled) == 1, gone
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"meshrag: job {gone[0].canceled[0]} canceled", err
