@@ -9,6 +9,7 @@ float such as 3.0 is still an integer, as JSON Schema has it).
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any
 
 from pydantic import AfterValidator, BeforeValidator, Field
@@ -35,6 +36,24 @@ def nul_free(value: str) -> str:
     return value
 
 
+#: a name a listing prints: no control character (C0, DEL, C1: a newline would forge a row,
+#: an escape sequence would drive the reader's terminal) and not blank
+_SHOWN = "[^\\x00-\\x1f\\x7f-\\x9f]"
+_SEEN = "[^\\x00-\\x20\\x7f-\\x9f]"
+SHOWN_NAME = {"pattern": f"^{_SHOWN}*{_SEEN}{_SHOWN}*$"}
+_SHOWN_NAME = re.compile(SHOWN_NAME["pattern"])  # Python reads the same escapes
+
+
+def shown_name(value: str) -> str:
+    """``value``, unless it holds a control character or only spaces (:data:`SHOWN_NAME`:
+    the JSON Schema says the same)."""
+    if not _SHOWN_NAME.fullmatch(value):
+        if any(ord(c) < 0x20 or 0x7F <= ord(c) <= 0x9F for c in value):
+            raise ValueError("must not contain control characters (newline, tab, escape, …)")
+        raise ValueError("must not be blank")
+    return value
+
+
 #: a JSON number: ``Annotated[int, Number]``, ``Annotated[float, Number]``
 Number = BeforeValidator(_a_number)
 
@@ -42,8 +61,9 @@ Number = BeforeValidator(_a_number)
 Text = Annotated[str, Field(json_schema_extra=NUL_FREE), AfterValidator(nul_free)]
 AssetName = Annotated[
     str,
-    Field(min_length=1, max_length=MAX_NAME_CHARS, json_schema_extra=NUL_FREE),
+    Field(min_length=1, max_length=MAX_NAME_CHARS, json_schema_extra=SHOWN_NAME),
     AfterValidator(nul_free),
+    AfterValidator(shown_name),
 ]
 IdempotencyKey = Annotated[
     str,

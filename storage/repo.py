@@ -168,6 +168,10 @@ def versions(session: Session, asset_id: uuid.UUID) -> Sequence[AssetVersion]:
     return rows
 
 
+#: the largest version number a database column holds (a signed 64-bit integer)
+MAX_VERSION_NUMBER = 2**63 - 1
+
+
 def get_version(session: Session, asset_id: uuid.UUID, number: int | None) -> AssetVersion:
     """Version ``number`` of the asset, or its head when ``number`` is None. One SELECT
     finds it, the asset looked up only when it finds none (so a delete in between is
@@ -175,6 +179,8 @@ def get_version(session: Session, asset_id: uuid.UUID, number: int | None) -> As
     if number is None:
         where = and_(Asset.id == asset_id, Asset.head_version_id == AssetVersion.id)
         version = session.scalars(select(AssetVersion).join(Asset, where)).one_or_none()
+    elif not 0 < number <= MAX_VERSION_NUMBER:  # no such version; and 2^63 binds nowhere
+        version = None
     else:
         version = session.scalars(
             select(AssetVersion).where(

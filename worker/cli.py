@@ -255,7 +255,17 @@ def _run_here(
             print(json.dumps({"job": str(job_id), "state": st.state.value, "error": error}))
         return 1
     if out is not None:
-        client.export(st.result.asset_id, out, version=st.result.version)
+        try:
+            client.export(st.result.asset_id, out, version=st.result.version)
+        except MeshragError as exc:  # the version is made: say which, and how to get it
+            r = st.result
+            print(
+                f"meshrag: {noun} {job_id} made version {r.version} of asset {r.asset_id}, "
+                f"but {exc}; `meshrag export {r.asset_id} --version {r.version} --out FILE` "
+                "writes it",
+                file=sys.stderr,
+            )
+            return 2
     summary = _summary(st, out)
     if extra is not None:
         summary.update(extra(client, st))
@@ -1364,7 +1374,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except MeshragError as exc:
         return _refused(args, exc)
-    except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
+    except (sqlalchemy.exc.DatabaseError, sqlalchemy.exc.InterfaceError) as exc:
         from worker.client import database_refused, database_unavailable
 
         # down or unreachable (temporary, not the job's failure), or refusing the URL

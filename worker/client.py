@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import threading
 import time
 import uuid
@@ -128,6 +129,13 @@ def database_refused(exc: BaseException) -> ConfigError | None:
     """The ConfigError a SQLAlchemy error means when the database server answered and
     refused the connection (:data:`_REFUSALS`): ``MESHRAG_DATABASE_URL`` must change;
     None for any other error."""
+    from sqlalchemy.exc import DatabaseError
+
+    if isinstance(exc, DatabaseError) and "file is not a database" in str(exc.orig):
+        return ConfigError(
+            "MESHRAG_DATABASE_URL names a file that is not a SQLite database (overwritten "
+            "or corrupt); point it at another file, or restore this one"
+        )
     if not isinstance(exc, OperationalError):
         return None
     text = str(exc.orig if exc.orig is not None else exc)
@@ -330,17 +338,24 @@ class Client:
         return self._read_upload(Path(source), what), filename or Path(source).name
 
     def _read_upload(self, path: Path, what: str) -> bytes:
-        """A prompt file's bytes, or InvalidPrompt naming why not (missing, folder, too big)."""
-        if path.is_dir():
-            raise InvalidPrompt(f"{path} is a directory, not {what}")
-        if not path.exists():
-            raise InvalidPrompt(f"{path} does not exist")
-        size = path.stat().st_size
-        if size > self.settings.max_prompt_bytes:
-            raise InvalidPrompt(
-                f"{path} is {size} bytes; the limit is {self.settings.max_prompt_bytes}"
-            )
-        return path.read_bytes()
+        """A prompt file's bytes, or InvalidPrompt naming why not (missing, folder, too big,
+        unreadable: a name too long, a file's bytes passed as a str path)."""
+        text = str(path)  # shown as given, unless it would not be one readable line
+        shown = text if len(text) <= 200 and text.isprintable() else repr(text[:200])
+        shown += " … (is it a path?)" if len(text) > 200 else ""
+        try:
+            if path.is_dir():
+                raise InvalidPrompt(f"{shown} is a directory, not {what}")
+            if not path.exists():
+                raise InvalidPrompt(f"{shown} does not exist")
+            size = path.stat().st_size
+            if size > self.settings.max_prompt_bytes:
+                raise InvalidPrompt(
+                    f"{shown} is {size} bytes; the limit is {self.settings.max_prompt_bytes}"
+                )
+            return path.read_bytes()
+        except OSError as exc:  # permission, a name too long, data given as a str
+            raise InvalidPrompt(f"cannot read {shown}: {exc.strerror or exc}") from None
 
     def _validate_prompt_bytes(self, data: bytes, prompt: PointCloudPrompt, seed: int = 0) -> None:
         from worker.pipeline.io import CloudLimits, read_prompt
@@ -906,11 +921,14 @@ class Client:
             mesh_key = v.mesh_key
         glb = self.rt.blobs.get(mesh_key)
         data = glb if fmt == "glb" else _convert_glb(glb, fmt)
-        out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".part")
         try:
+            out.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_bytes(data)
             tmp.replace(out)
+        except OSError as exc:  # permission, a file where a directory is, a name too long
+            tmp.unlink(missing_ok=True)
+            raise InvalidRequest(f"cannot write {str(out)!r}: {exc.strerror or exc}") from None
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
@@ -1053,9 +1071,29 @@ def export_format(out: Path, fmt: str | None = None) -> str:
     fmt = (fmt or out.suffix.lstrip(".") or "glb").lower()
     if fmt not in EXPORT_FORMATS:
         raise InvalidRequest(f"cannot export as {fmt!r}; use {', '.join(EXPORT_FORMATS)}")
-    if out.is_dir():
-        raise InvalidRequest(f"cannot export to {str(out)!r}: it is a directory; name a file")
+    try:
+        problem = _out_problem(out)
+    except OSError as exc:  # a name too long to look up, a loop of links
+        problem = exc.strerror or str(exc)
+    if problem:
+        raise InvalidRequest(f"cannot export to {str(out)!r}: {problem}")
     return fmt
+
+
+def _out_problem(out: Path) -> str | None:
+    """Why a file cannot be written at ``out`` (checked before a job runs), or None."""
+    if out.is_dir():
+        return "it is a directory; name a file"
+    if out.exists() and not out.is_file():  # a device or a pipe would be replaced
+        return "it is not a regular file"
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{str(parent)!r} is not a directory"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{str(parent)!r} is not writable"
+    return None
 
 
 def _part_order(node: str) -> tuple[int, str]:

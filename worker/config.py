@@ -41,6 +41,32 @@ def _default_home() -> Path:
     return Path(user_data_dir("meshrag", appauthor=False))
 
 
+def check_database_url(url: str) -> None:
+    """ConfigError naming ``MESHRAG_DATABASE_URL`` unless ``url`` is a SQLAlchemy URL
+    whose dialect and driver this install has, naming a database (a SQLite URL with no
+    file would be an in-memory database: everything lost at exit)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    try:
+        parsed = make_url(url)
+        dialect = parsed.get_dialect()
+    except (ArgumentError, NoSuchModuleError, ValueError) as exc:
+        raise ConfigError(f"MESHRAG_DATABASE_URL {url!r} is not a database URL: {exc}") from None
+    try:
+        dialect.import_dbapi()
+    except ImportError as exc:
+        raise ConfigError(
+            f"MESHRAG_DATABASE_URL {url!r}: its driver is not installed ({exc}); use "
+            "sqlite:///PATH or postgresql+psycopg://…"
+        ) from None
+    if parsed.get_backend_name() == "sqlite" and parsed.database in (None, "", ":memory:"):
+        raise ConfigError(
+            f"MESHRAG_DATABASE_URL {url!r} names no file (an in-memory database loses "
+            "everything when the process ends); use sqlite:///PATH"
+        )
+
+
 class ConfigError(MeshragError, ValueError):
     """A ``MESHRAG_*`` environment variable that cannot be used; the message names it.
     A deliberate error like the others (code ``internal``: for a web backend, a 500 its
@@ -123,6 +149,7 @@ class Settings:
             check_blob_url(blob_url, env.get(ENDPOINT_ENV))
         except ValueError as exc:
             raise unusable_blob_store(exc) from None
+        check_database_url(database_url)
         cross = (env.get("MESHRAG_CROSS_JOB") or "").strip().lower()
         if cross not in ("", "0", "1", "true", "false", "yes", "no"):
             raise ConfigError(f"MESHRAG_CROSS_JOB must be 0 or 1, not {cross!r}")

@@ -28,6 +28,7 @@ from schemas.errors import (
     ErrorInfo,
     GenerationFailed,
     InvalidPrompt,
+    InvalidRequest,
     MeshragError,
     NotFound,
 )
@@ -55,6 +56,9 @@ class PartsStillOpen(RuntimeError):
     redelivered batch twice, or a requeue re-planned the job): a transient error, so the
     task retries with backoff instead of failing the job."""
 
+
+#: the longest stale time a reaper takes (about 31 years; a datetime cannot go much further)
+MAX_STALE_AFTER_S = 1e9
 
 #: A version is still made when the failed parts hold at most this share of the points.
 MAX_FAILED_POINT_SHARE = 0.10
@@ -1122,6 +1126,11 @@ def reap(
     from storage.models import utcnow
 
     limit = rt.settings.stale_after_s if stale_after_s is None else stale_after_s
+    if not 0 < limit <= MAX_STALE_AFTER_S:  # also refuses NaN; a negative one reaped all
+        raise InvalidRequest(
+            f"stale_after_s must be a number of seconds > 0 and at most "
+            f"{MAX_STALE_AFTER_S:.0e}, got {limit}"
+        )
     now = utcnow()
     cutoff = now - timedelta(seconds=limit)
     # a job that never started is given as long as max_attempts requeues take

@@ -24,7 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from worker.pipeline.io import MAX_ABS_COORDINATE, beyond_bound, merge_frame, mesh_file_problem
+from worker.pipeline.io import (
+    MAX_ABS_COORDINATE,
+    beyond_bound,
+    face_index_problem,
+    merge_frame,
+    mesh_file_problem,
+)
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -72,6 +78,11 @@ def load_mesh_file(data: bytes, fmt: str) -> Any:
     if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0:
         problem = mesh_file_problem(data, fmt)  # trimesh reads gzip or a bad STL as empty
         if problem:
+            raise ValueError(f"could not read the file as a {fmt} mesh: {problem}")
+    meshes = loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else [loaded]
+    for mesh in meshes:  # a face index past the vertices (or below 0) breaks every step
+        faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3), np.int64)))
+        if problem := face_index_problem(faces, len(mesh.vertices)):
             raise ValueError(f"could not read the file as a {fmt} mesh: {problem}")
     return loaded
 

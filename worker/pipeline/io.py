@@ -185,11 +185,15 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
         bad = int(np.count_nonzero(~np.isfinite(normals)))
         if bad:
             raise InvalidPrompt(f"prompt has {bad} NaN/inf normal components")
-        length = np.linalg.norm(normals, axis=1)
+        # each normal scaled by its largest component first: 1e300 normals do not
+        # overflow the norm (and come out as zeros), tiny ones do not underflow it
+        peak = np.abs(normals).max(axis=1, keepdims=True)
+        scaled = np.divide(normals, peak, out=np.zeros_like(normals), where=peak > 0)
+        length = np.linalg.norm(scaled, axis=1) * peak[:, 0]
         zero = int(np.count_nonzero(length < _ZERO_NORMAL))
         if zero:
             raise InvalidPrompt(f"prompt has {zero} zero-length normals")
-        normals = np.ascontiguousarray(normals / length[:, None])
+        normals = np.ascontiguousarray(scaled / np.linalg.norm(scaled, axis=1)[:, None])
     return PointCloud(points, normals)
 
 
@@ -954,6 +958,8 @@ def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
         raise InvalidPrompt(f"could not read {fmt} mesh: {problem or 'it has no faces'}")
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     _check_mesh_vertices(vertices, fmt)
+    if problem := face_index_problem(np.asarray(loaded.faces), len(vertices)):
+        raise InvalidPrompt(f"could not read {fmt} mesh: {problem}")
     centre, scale = merge_frame(vertices)
     if scale == 1.0 and not centre.any():
         return loaded.process()
@@ -961,6 +967,18 @@ def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
     loaded.process()
     loaded.vertices = np.asarray(loaded.vertices, dtype=np.float64) * scale + centre
     return loaded
+
+
+def face_index_problem(faces: IntArray, n_vertices: int) -> str | None:
+    """What is wrong with ``faces`` if an index names none of the ``n_vertices`` vertices
+    (a GLB's index accessor, or a PLY face row, may point past them, or below 0)."""
+    if faces.size == 0:
+        return None
+    low, high = int(faces.min()), int(faces.max())
+    if low >= 0 and high < n_vertices:
+        return None
+    bad = high if high >= n_vertices else low
+    return f"a face refers to vertex {bad}, but the mesh has {n_vertices} vertices"
 
 
 def _sample_mesh(mesh: trimesh.Trimesh, count: int, seed: int, fmt: str) -> PointCloud:

@@ -100,7 +100,11 @@ class WrapConfig(_FaceBudget):
         default=200, ge=4, le=100_000, description="faces per part after decimation"
     )
     edge: float = Field(
-        default=0.12, gt=0.0, le=2.0, description="longest hull edge before projection (normalized)"
+        default=0.12,
+        ge=0.03,
+        le=2.0,
+        description="longest hull edge before projection (normalized; each halving "
+        "quadruples the faces subdivided: 0.03 gives a part about 60k)",
     )
     neighbours: int = Field(default=8, ge=1, le=64, description="points per tangent plane")
     rounds: int = Field(default=2, ge=0, le=10, description="projection passes")

@@ -1,0 +1,283 @@
+"""Input a hostile or careless user sends, found by a red-team pass: each is refused with
+one clear error naming the problem, and changes nothing."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from schemas import EditRequest, GenerateRequest, InvalidPrompt, JobState, NotFound, PartOps
+from schemas.errors import InvalidRequest
+from tests.unit.scenes import two_boxes_obj
+from worker import service
+from worker.cli import main
+from worker.client import Client
+from worker.config import ConfigError, Settings
+from worker.pipeline.io import CloudLimits, validate_cloud
+from worker.pipeline.types import PointCloud
+
+
+@pytest.fixture
+def client(settings: Settings) -> Client:
+    return Client(settings)
+
+
+def _glb(positions: np.ndarray, indices: list[int]) -> bytes:
+    """A one-mesh GLB: ``positions`` (n,3) float32 and a uint32 index accessor."""
+    pos = np.asarray(positions, np.float32)
+    idx = np.asarray(indices, np.uint32)
+    binary = pos.tobytes() + idx.tobytes()
+    gltf = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "buffers": [{"byteLength": len(binary)}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": pos.nbytes},
+            {"buffer": 0, "byteOffset": pos.nbytes, "byteLength": idx.nbytes},
+        ],
+        "accessors": [
+            {
+                "bufferView": 0,
+                "componentType": 5126,
+                "count": len(pos),
+                "type": "VEC3",
+                "min": pos.min(axis=0).tolist(),
+                "max": pos.max(axis=0).tolist(),
+            },
+            {"bufferView": 1, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
+        ],
+    }
+    text = json.dumps(gltf).encode()
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    chunks = struct.pack("<I4s", len(text), b"JSON") + text
+    chunks += struct.pack("<I4s", len(binary), b"BIN\0") + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+TRIANGLE = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+
+
+def test_a_glb_whose_faces_point_past_its_vertices_is_refused_at_upload(client: Client) -> None:
+    assert client.upload_prompt(_glb(TRIANGLE, [0, 1, 2]), filename="ok.glb")  # the builder
+    with pytest.raises(InvalidPrompt, match="a face refers to vertex 99, but the mesh has 3"):
+        client.upload_prompt(_glb(TRIANGLE, [0, 1, 99]), filename="bad.glb")
+    with pytest.raises(InvalidPrompt, match="refers to vertex 99"):
+        client.import_mesh(_glb(TRIANGLE, [0, 1, 99]), filename="bad.glb")
+    assert client.assets() == []
+
+
+def test_a_files_bytes_given_as_a_str_are_refused_as_an_unreadable_path(client: Client) -> None:
+    data = "ply\nformat ascii 1.0\n" + "0 0 0\n" * 200
+    # one line: the str shown quoted and cut, and the question it raises
+    with pytest.raises(
+        InvalidPrompt, match=r"^cannot read 'ply\\nformat [^\n]* \(is it a path\?\)"
+    ):
+        client.upload_prompt(data)
+
+
+def test_an_imported_ply_whose_faces_point_past_its_vertices_is_refused(client: Client) -> None:
+    rows = [f"{i % 10} {i // 10} {(i * 7) % 3}" for i in range(100)]
+    ply = "\n".join(
+        [
+            "ply",
+            "format ascii 1.0",
+            "element vertex 100",
+            "property float x",
+            "property float y",
+            "property float z",
+            "element face 2",
+            "property list uchar int vertex_indices",
+            "end_header",
+            *rows,
+            "3 0 1 2",
+            "3 0 1 500",
+        ]
+    )
+    with pytest.raises(InvalidPrompt, match="refers to vertex 500, but the mesh has 100"):
+        client.import_mesh(ply.encode(), filename="bad.ply")
+    assert client.assets() == []
+
+
+def test_a_version_number_past_what_a_column_holds_is_not_found(
+    client: Client, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    part = client.manifest(asset, 1).parts[0].part_id
+    huge = 2**63
+    calls = [
+        lambda: client.manifest(asset, huge),
+        lambda: client.export(asset, tmp_path / "x.glb", version=huge),
+        lambda: client.revert(asset, huge),
+        lambda: client.diff(asset, 1, huge),
+        lambda: client.submit(
+            EditRequest(asset_id=asset, base_version=huge, guidance=PartOps(remove=[part]))
+        ),
+    ]
+    for call in calls:
+        with pytest.raises(NotFound, match=f"has no version {huge}"):
+            call()
+    assert main(["revert", str(asset), str(huge)]) == 2
+    assert f"has no version {huge}" in capsys.readouterr().err
+    assert [v.number for v in client.history(asset)] == [1]
+
+
+@pytest.mark.parametrize("stale", [-5.0, 0.0, math.nan, math.inf, 1e18])
+def test_reap_takes_only_a_sensible_stale_time(
+    client: Client, chair_ply: Path, stale: float
+) -> None:
+    """-5 s failed a healthy running job; inf, nan and 1e18 crashed in timedelta."""
+    prompt = client.upload_prompt(chair_ply)
+    job, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    assert service.plan(client.rt, job) == [0]
+    with pytest.raises(InvalidRequest, match="stale_after_s must be a number of seconds > 0"):
+        client.reap(stale)
+    assert client.status(job).state is JobState.running
+
+
+def test_cli_reap_refuses_a_negative_stale_time(
+    home: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["reap", "--stale-after", "-5"]) == 2
+    assert "stale_after_s must be a number of seconds > 0" in capsys.readouterr().err
+
+
+def test_an_export_refuses_a_device_a_file_parent_and_an_unwritable_name(
+    client: Client, tmp_path: Path
+) -> None:
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    tmp_path = tmp_path / "out"
+    tmp_path.mkdir()
+    pipe = tmp_path / "pipe.glb"  # a named pipe (as a device would, it would be replaced)
+    os.mkfifo(pipe)
+    with pytest.raises(InvalidRequest, match="it is not a regular file"):
+        client.export(asset, pipe)
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode)  # still the pipe
+    plain = tmp_path / "plain.ply"
+    plain.write_bytes(b"x")
+    with pytest.raises(InvalidRequest, match=r"plain\.ply' is not a directory"):
+        client.export(asset, plain / "x.obj")
+    with pytest.raises(InvalidRequest, match=r"cannot export to .*File name too long"):
+        client.export(asset, tmp_path / ("n" * 300 + ".glb"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe.glb", "plain.ply"]  # no .part
+
+
+def test_generate_out_under_a_file_is_refused_before_the_job(
+    home: Path, chair_ply: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"x")
+    assert main(["generate", str(chair_ply), "--out", str(plain / "x.glb"), "--quiet"]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+    assert Client(Settings.from_env()).jobs() == []
+
+
+@pytest.mark.parametrize(
+    ("url", "says"),
+    [
+        ("bogus://", "is not a database URL"),
+        ("not a url", "is not a database URL"),
+        ("mysql://x/y", "its driver is not installed"),
+        ("sqlite:///", "names no file"),
+        ("sqlite://", "names no file"),
+    ],
+)
+def test_an_unusable_database_url_is_a_configuration_error(
+    home: Path, url: str, says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(ConfigError, match=f"MESHRAG_DATABASE_URL.*{says}"):
+        Settings.from_env({"MESHRAG_HOME": str(home), "MESHRAG_DATABASE_URL": url})
+    os.environ["MESHRAG_DATABASE_URL"] = url
+    try:
+        assert main(["assets"]) == 2
+    finally:
+        del os.environ["MESHRAG_DATABASE_URL"]
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("meshrag: configuration: MESHRAG_DATABASE_URL") and says in err, err
+
+
+def test_a_database_file_that_is_not_sqlite_is_a_configuration_error(
+    home: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    garbage = home / "garbage.db"
+    garbage.parent.mkdir(parents=True, exist_ok=True)
+    garbage.write_bytes(os.urandom(8192))
+    monkeypatch.setenv("MESHRAG_DATABASE_URL", f"sqlite:///{garbage}")
+    assert main(["assets"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "names a file that is not a SQLite database" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "name", ["   ", "\t", "a\nb", "two\r\nlines", "\x1b[2Jcleared", "bell\x07", "c1\x85"]
+)
+def test_asset_names_with_control_characters_or_blank_are_refused(
+    client: Client, chair_ply: Path, name: str
+) -> None:
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    with pytest.raises(InvalidRequest, match=r"the asset name .*(control characters|blank)"):
+        client.rename_asset(asset, name)
+    prompt = client.upload_prompt(chair_ply)
+    with pytest.raises(ValidationError, match=r"asset_name\n.*(control characters|blank)"):
+        GenerateRequest(prompt=prompt, asset_name=name)
+    assert client.asset(asset).name == "boxes" and len(client.jobs()) == 0
+    assert client.rename_asset(asset, " oak chair ").name == " oak chair "  # spaces inside
+
+
+def test_the_schema_says_what_the_name_rule_says() -> None:
+    import re
+    from typing import Any
+
+    from schemas import json_schema
+
+    def patterns(node: Any, under: bool = False) -> list[str]:
+        if isinstance(node, dict):
+            found = [node["pattern"]] if under and "pattern" in node else []
+            for key, value in node.items():
+                found += patterns(value, under or key == "asset_name")
+            return found
+        if isinstance(node, list):
+            return [p for item in node for p in patterns(item, under)]
+        return []
+
+    shown = set(patterns(json_schema()))
+    assert len(shown) == 1, shown
+    pattern = re.compile(shown.pop())
+    for name in ["chair", " x ", "a\u00a0b"]:
+        assert pattern.fullmatch(name), name
+    for name in ["", "   ", "a\nb", "\x1b[2J", "\x85"]:
+        assert not pattern.fullmatch(name), name
+
+
+def test_huge_normals_are_normalized_not_zeroed() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(200, 3))
+    normals = rng.normal(size=(200, 3)) * 1e300
+    cloud = validate_cloud(PointCloud(points, normals), CloudLimits())
+    assert cloud.normals is not None
+    np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1.0, rtol=1e-12)
+    expected = normals / np.abs(normals).max(axis=1, keepdims=True)
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    np.testing.assert_allclose(cloud.normals, expected, rtol=1e-12)
+
+
+def test_wrap_refuses_an_edge_that_would_subdivide_for_hours(
+    client: Client, chair_ply: Path
+) -> None:
+    prompt = client.upload_prompt(chair_ply)
+    with pytest.raises(InvalidRequest, match="edge"):
+        client.submit(
+            GenerateRequest(prompt=prompt, generator="wrap", generator_config={"edge": 0.001})
+        )
+    assert client.jobs() == []
