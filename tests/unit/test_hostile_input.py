@@ -281,3 +281,25 @@ def test_wrap_refuses_an_edge_that_would_subdivide_for_hours(
             GenerateRequest(prompt=prompt, generator="wrap", generator_config={"edge": 0.001})
         )
     assert client.jobs() == []
+
+
+def test_a_generate_whose_out_fails_after_the_job_names_the_version_made(
+    home: Path, chair_ply: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """The file system changed under --out while the job ran: exit 2, and the line says
+    which version was made and how to write it, so a retry does not make a second asset."""
+
+    def full(self: Client, *_: object, **__: object) -> Path:
+        raise InvalidRequest("cannot write 'x.glb': No space left on device")
+
+    monkeypatch.setattr(Client, "export", full)
+    assert main(["generate", str(chair_ply), "--out", str(tmp_path / "x.glb"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    (asset,) = Client(Settings.from_env()).assets()
+    assert (
+        err.startswith("meshrag: job ")
+        and (f"made version 1 of asset {asset.asset_id}, but cannot write 'x.glb': No space left")
+        in err
+        and f"`meshrag export {asset.asset_id} --version 1 --out FILE`" in err
+    ), err
