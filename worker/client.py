@@ -7,6 +7,7 @@ plan task after the job row commits; in embedded mode a background thread runs t
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
@@ -29,6 +30,7 @@ from schemas.errors import (
     ErrorInfo,
     InvalidPrompt,
     InvalidRequest,
+    MeshragError,
     NotFound,
     Unavailable,
 )
@@ -928,7 +930,10 @@ class Client:
             tmp.replace(out)
         except OSError as exc:  # permission, a file where a directory is, a name too long
             tmp.unlink(missing_ok=True)
-            raise InvalidRequest(f"cannot write {str(out)!r}: {exc.strerror or exc}") from None
+            said = f"cannot write {str(out)!r}: {exc.strerror or exc}"
+            if exc.errno in _MACHINE_ERRNOS:  # not the caller's path: the machine's trouble
+                raise MeshragError(said) from exc
+            raise InvalidRequest(said) from None
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
@@ -936,6 +941,10 @@ class Client:
 
 
 EXPORT_FORMATS = ("glb", "obj", "ply")
+
+#: write errors that are the machine's (disk full, quota, I/O, read-only), not the path's:
+#: an internal error (a web backend's 500), where a bad path is a 400
+_MACHINE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS})
 
 
 #: what running a job in this process needs beyond the light install (the `worker` extra)

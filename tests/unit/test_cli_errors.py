@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas.errors import InvalidPrompt, InvalidRequest
+from schemas.errors import InvalidPrompt, InvalidRequest, MeshragError
 from schemas.requests import GenerateRequest
 from worker.cli import main
 from worker.client import Client, parse_id
@@ -203,8 +203,9 @@ def test_an_export_that_fails_while_writing_leaves_no_part_file(
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(Path, "replace", disk_full)
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(MeshragError, match=r"cannot write .*No space left") as caught:
         client.export(asset, tmp_path / "x.glb")
+    assert caught.value.code.value == "internal"  # the machine's trouble, not a bad path
     assert not (tmp_path / "x.glb").exists() and list(tmp_path.glob("*.part")) == []
 
 
