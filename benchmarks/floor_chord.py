@@ -103,7 +103,7 @@ def fresh(size: int) -> bytes:
     global _noise
     if len(_noise) < size:
         _noise = os.urandom(max(size, 1 << 20))
-    return (uuid.uuid4().bytes + _noise)[: max(size, 16)]
+    return uuid.uuid4().bytes + _noise[: max(size, 16) - 16]  # copies size bytes, not 1 MiB
 
 
 def submit(conn: Any, run: str, request: dict[str, Any]) -> None:

@@ -38,17 +38,18 @@ def nul_free(value: str) -> str:
 
 #: a name a listing prints: no control character (C0, DEL, C1: a newline would forge a row,
 #: an escape sequence would drive the reader's terminal) and not blank
-_SHOWN = "[^\\x00-\\x1f\\x7f-\\x9f]"
-_SEEN = "[^\\x00-\\x20\\x7f-\\x9f]"
+_CONTROL = "\\x00-\\x1f\\x7f-\\x9f"
+_SHOWN, _SEEN = f"[^{_CONTROL}]", f"[^{_CONTROL}\\x20]"
 SHOWN_NAME = {"pattern": f"^{_SHOWN}*{_SEEN}{_SHOWN}*$"}
-_SHOWN_NAME = re.compile(SHOWN_NAME["pattern"])  # Python reads the same escapes
+# Python's re reads the same escapes as JSON Schema's patterns
+_SHOWN_NAME, _A_CONTROL = re.compile(SHOWN_NAME["pattern"]), re.compile(f"[{_CONTROL}]")
 
 
 def shown_name(value: str) -> str:
     """``value``, unless it holds a control character or only spaces (:data:`SHOWN_NAME`:
     the JSON Schema says the same)."""
     if not _SHOWN_NAME.fullmatch(value):
-        if any(ord(c) < 0x20 or 0x7F <= ord(c) <= 0x9F for c in value):
+        if _A_CONTROL.search(value):
             raise ValueError("must not contain control characters (newline, tab, escape, …)")
         raise ValueError("must not be blank")
     return value

@@ -703,11 +703,10 @@ class Client:
         ``has_head``, only those with a version (True: a gallery) or only those without
         (False: a first job still running, or failed, which left the asset empty). The
         next page: ``before`` = the last asset's ``cursor`` (or its id, while it exists)."""
-        from schemas.fields import AssetName
-        from worker.history import checked_field
+        from worker.history import checked_name
 
         if name is not None:
-            name = checked_field(AssetName, name, "the asset name")
+            name = checked_name(name)
         after = _page_start(before, "asset")
         with self.rt.db.session() as s:
             rows = repo.list_assets(
@@ -854,12 +853,11 @@ class Client:
     def rename_asset(self, asset_id: uuid.UUID | str, name: str | None) -> AssetInfo:
         """Give the asset a new name (None: no name; names need not be unique), checked as
         a request's ``asset_name`` is. Its versions, jobs and blobs are unchanged."""
-        from schemas.fields import AssetName
-        from worker.history import checked_field
+        from worker.history import checked_name
 
         aid = parse_id(asset_id, "asset")
         if name is not None:
-            name = checked_field(AssetName, name, "the asset name")
+            name = checked_name(name)
         with self.rt.db.session() as s:
             return _asset_info(*repo.rename_asset(s, aid, name))
 
@@ -981,19 +979,21 @@ def _not_stopped(
     """Why ``delete_asset(cancel=True)`` deleted nothing: ``job`` still runs (None: jobs
     kept being submitted) ``waited`` seconds on; ``canceled``: the jobs that ended."""
     if job is not None:
-        what = f"job {job} of asset {asset_id} is still running {waited:.1f} s after it was "
+        what = f"job {job} of asset {asset_id} is still running {waited:.1f} s after it was asked"
     else:
-        what = f"jobs of asset {asset_id} were still being submitted {waited:.1f} s after the "
-    what += "asked to stop" if job is not None else "first was asked to stop"
+        what = (
+            f"jobs of asset {asset_id} were still being submitted {waited:.1f} s after the "
+            "first was asked"
+        )
     ended = ""
     if canceled:
         shown = ", ".join(str(j) for j in canceled[:5]) + (" …" if len(canceled) > 5 else "")
         ended = f"; {len(canceled)} of its jobs ended canceled meanwhile ({shown})"
     return Conflict(
-        f"{what}: nothing deleted{ended}. A running job stops at its worker's next stage or "
-        "batch and then ends canceled; one whose worker is gone is ended by `meshrag reap` "
-        "once it has not moved for MESHRAG_STALE_AFTER_S (sooner with --stale-after). "
-        "Then delete again"
+        f"{what} to stop: nothing deleted{ended}. A running job stops at its worker's next "
+        "stage or batch and then ends canceled; one whose worker is gone is ended by "
+        "`meshrag reap` once it has not moved for MESHRAG_STALE_AFTER_S (sooner with "
+        "--stale-after). Then delete again"
     )
 
 

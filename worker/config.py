@@ -41,6 +41,10 @@ def _default_home() -> Path:
     return Path(user_data_dir("meshrag", appauthor=False))
 
 
+#: the longest stale time a reaper takes (about 31 years; a datetime cannot go much further)
+MAX_STALE_AFTER_S = 1e9
+
+
 def check_database_url(url: str) -> None:
     """ConfigError naming ``MESHRAG_DATABASE_URL`` unless ``url`` is a SQLAlchemy URL
     whose dialect and driver this install has, naming a database (a SQLite URL with no
@@ -137,7 +141,11 @@ class Settings:
             ("MESHRAG_MAX_POINTS", max_points >= MIN_PROMPT_POINTS, f">= {MIN_PROMPT_POINTS}"),
             ("MESHRAG_MAX_PROMPT_MB", max_bytes > 0, "> 0"),
             ("MESHRAG_MAX_ATTEMPTS", max_attempts >= 1, ">= 1"),
-            ("MESHRAG_STALE_AFTER_S", stale_after > 0, "> 0"),
+            (
+                "MESHRAG_STALE_AFTER_S",
+                0 < stale_after <= MAX_STALE_AFTER_S,
+                f"> 0 and <= {MAX_STALE_AFTER_S:.0e}",
+            ),
             ("MESHRAG_PART_LEASE_S", lease > 0, "> 0"),
             ("MESHRAG_BATCH_FLUSH_MS", flush >= 0, ">= 0"),
         ):

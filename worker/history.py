@@ -40,6 +40,11 @@ def checked_field(kind: Any, value: str, what: str) -> str:
         raise InvalidRequest(f"{what} {value[:40]!r}: {problem}") from None
 
 
+def checked_name(name: str) -> str:
+    """An asset name checked as a request's ``asset_name`` is (InvalidRequest otherwise)."""
+    return checked_field(AssetName, name, "the asset name")
+
+
 def version_info(
     session: Session,
     version: AssetVersion,
@@ -110,7 +115,7 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
         raise InvalidPrompt(f"{filename} is {len(data)} bytes; the limit is {limit}")
     filename = checked_field(Text, filename, "the file name")  # it names the asset and version
     if name is not None:
-        name = checked_field(AssetName, name, "the asset name")
+        name = checked_name(name)
     try:
         fmt = import_format(filename)
         if not data:

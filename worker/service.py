@@ -41,7 +41,7 @@ from storage.blobs import BlobStore, blob_store_from_url, put_many
 from storage.db import Database
 from storage.models import as_utc
 from worker import events
-from worker.config import Settings, unusable_blob_store
+from worker.config import MAX_STALE_AFTER_S, Settings, unusable_blob_store
 from worker.pipeline.types import IntArray, PointCloud
 from worker.processes import ProcessThread
 
@@ -56,9 +56,6 @@ class PartsStillOpen(RuntimeError):
     redelivered batch twice, or a requeue re-planned the job): a transient error, so the
     task retries with backoff instead of failing the job."""
 
-
-#: the longest stale time a reaper takes (about 31 years; a datetime cannot go much further)
-MAX_STALE_AFTER_S = 1e9
 
 #: A version is still made when the failed parts hold at most this share of the points.
 MAX_FAILED_POINT_SHARE = 0.10

@@ -146,6 +146,11 @@ def test_reap_takes_only_a_sensible_stale_time(
     assert client.status(job).state is JobState.running
 
 
+def test_the_stale_time_setting_has_the_reapers_bound(home: Path) -> None:
+    with pytest.raises(ConfigError, match=r"MESHRAG_STALE_AFTER_S must be > 0 and <= 1e\+09"):
+        Settings.from_env({"MESHRAG_HOME": str(home), "MESHRAG_STALE_AFTER_S": "1e18"})
+
+
 def test_cli_reap_refuses_a_negative_stale_time(
     home: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

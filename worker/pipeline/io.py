@@ -189,11 +189,11 @@ def validate_cloud(cloud: PointCloud, limits: CloudLimits) -> PointCloud:
         # overflow the norm (and come out as zeros), tiny ones do not underflow it
         peak = np.abs(normals).max(axis=1, keepdims=True)
         scaled = np.divide(normals, peak, out=np.zeros_like(normals), where=peak > 0)
-        length = np.linalg.norm(scaled, axis=1) * peak[:, 0]
-        zero = int(np.count_nonzero(length < _ZERO_NORMAL))
+        scaled_length = np.linalg.norm(scaled, axis=1)
+        zero = int(np.count_nonzero(scaled_length * peak[:, 0] < _ZERO_NORMAL))
         if zero:
             raise InvalidPrompt(f"prompt has {zero} zero-length normals")
-        normals = np.ascontiguousarray(scaled / np.linalg.norm(scaled, axis=1)[:, None])
+        normals = np.ascontiguousarray(scaled / scaled_length[:, None])
     return PointCloud(points, normals)
 
 
