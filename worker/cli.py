@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from schemas.errors import InvalidRequest, MeshragError, Unavailable
 from schemas.jobs import JobState, JobStatus, Stage
 from schemas.requests import DEFAULT_GENERATOR, DEFAULT_PRUNE, DEFAULT_SEGMENTER
-from worker.config import ConfigError, Settings
+from worker.config import DELETE_WAIT_S, ConfigError, Settings
 
 STAGES = [s.value for s in Stage]
 #: exit code of a command that met an unreachable service (sysexits' EX_TEMPFAIL): retry it
@@ -612,7 +612,7 @@ def cmd_delete(args: argparse.Namespace) -> int:
     if args.timeout is not None and not args.cancel:
         raise InvalidRequest("--timeout is how long --cancel waits: give both, or neither")
     client = _client(Settings.from_env())
-    timeout = 60.0 if args.timeout is None else args.timeout
+    timeout = DELETE_WAIT_S if args.timeout is None else args.timeout
     gone = client.delete_asset(args.asset, cancel=args.cancel, timeout=timeout)
     if args.json:
         print(gone.model_dump_json())
@@ -1222,7 +1222,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--timeout",
         type=float,
-        help="with --cancel: seconds to wait for the jobs to stop (default 60)",
+        help=f"with --cancel: seconds to wait for the jobs to stop (default {DELETE_WAIT_S:g})",
     )
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.set_defaults(func=cmd_delete)

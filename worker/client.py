@@ -11,6 +11,7 @@ import errno
 import functools
 import hashlib
 import json
+import operator
 import os
 import threading
 import time
@@ -50,7 +51,7 @@ from storage import repo
 from storage.blobs import BlobStoreUnavailable
 from storage.gc import Collected, collect
 from storage.models import Asset, as_utc
-from worker.config import ConfigError, Settings
+from worker.config import DELETE_WAIT_S, ConfigError, Settings
 from worker.pipeline.plugins import Registry
 from worker.service import Runtime, fail, put_blob
 
@@ -80,6 +81,24 @@ def parse_id(value: uuid.UUID | str, what: str) -> uuid.UUID:
             f"{what} id {str(value)[:80]!r} is not an id: expected a UUID such as "
             "3f2a9c1e-8b4d-4e1f-9a0b-2c3d4e5f6a7b"
         ) from None
+
+
+def parse_version(value: object, what: str = "version") -> int:
+    """``value`` as a version number: an int (a numpy integer too), not a bool (``True``
+    read as version 1), a float or a str; InvalidRequest naming ``what`` otherwise."""
+    if not isinstance(value, bool):
+        try:
+            return operator.index(value)  # type: ignore[arg-type]
+        except TypeError:
+            pass
+    raise InvalidRequest(
+        f"{what} must be a version number (an integer), got the "
+        f"{type(value).__name__} {str(value)[:80]!r}"
+    )
+
+
+def _version_or_head(value: object) -> int | None:
+    return None if value is None else parse_version(value)
 
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -257,11 +276,12 @@ class Client:
         except ValueError as exc:
             raise InvalidPrompt(_first_error(exc)) from exc
 
-    def _check_image(self, data: bytes, name: str) -> None:
+    def _check_image(self, data: bytes, name: str) -> Any:
+        """The image decoded, (h,w,4) uint8 RGBA; InvalidPrompt if it cannot be."""
         from worker.pipeline.lift.images import ImageLimits, read_image
 
         try:
-            read_image(data, ImageLimits.within(self.settings.max_prompt_bytes), name=name)
+            return read_image(data, ImageLimits.within(self.settings.max_prompt_bytes), name=name)
         except ValueError as exc:
             raise InvalidPrompt(str(exc)) from exc
 
@@ -300,14 +320,18 @@ class Client:
         self, prompt: ImagePrompt | TextPrompt, lifter: str | None, lifter_config: dict[str, Any]
     ) -> None:
         """Image/text prompts: the lifter exists, takes this kind, its config parses; the
-        images are stored and decode; a text the template library cannot match is refused."""
-        from worker.pipeline.lift import lifter_for
+        images are stored and decode, and each shows an object the visual hull can carve;
+        a text the template library cannot match is refused."""
+        from worker.pipeline.lift import VisualHullConfig, lifter_for
+        from worker.pipeline.lift.visual_hull import empty_view_problem
 
         spec = lifter_for(prompt.kind, lifter)
-        spec.parse_config(lifter_config)
+        config = spec.parse_config(lifter_config)
         if isinstance(prompt, ImagePrompt):
+            # silhouettes to carve: each view must show something (else an empty asset)
+            hull = config if isinstance(config, VisualHullConfig) else None
             for n, view in enumerate(prompt.views):
-                if (view.blob.key, "image") in self._validated:
+                if (view.blob.key, "image") in self._validated and hull is None:
                     continue
                 try:
                     data = self.rt.blobs.get(view.blob)
@@ -316,8 +340,13 @@ class Client:
                         f"view {n + 1}: image blob {view.blob.key} is not stored; "
                         "upload it with upload_image first"
                     ) from exc
-                self._check_image(data, view.filename or f"view {n + 1}")
+                name = view.filename or f"view {n + 1}"
+                rgba = self._check_image(data, name)
                 self._validated.add((view.blob.key, "image"))
+                if hull is not None and (problem := empty_view_problem(rgba, hull)):
+                    raise InvalidPrompt(
+                        f"view {n + 1} ({name}) shows no object to carve: {problem}"
+                    )
         elif spec.name == "text_library":
             from worker.pipeline.lift.text_library import rank
 
@@ -718,10 +747,12 @@ class Client:
         """The job's status once it finishes; TimeoutError after ``timeout``.
 
         Woken by the job's events (:mod:`worker.events`), and reading the database at least
-        every ``poll`` seconds. A database that stops answering meanwhile (a restart, a
-        failover) is asked again every ``poll`` seconds (at least 0.5) until ``timeout``:
-        the job runs on, and its status is read when the database is back. Unavailable if
-        it is still away at the deadline.
+        every ``poll`` seconds. In embedded mode, a job whose process on this host has
+        ended is ended (failed, or canceled if it was asked to stop) as ``reap`` would, and
+        returned at once: nothing else would run it. A database that stops answering
+        meanwhile (a restart, a failover) is asked again every ``poll`` seconds (at least
+        0.5) until ``timeout``: the job runs on, and its status is read when the database
+        is back. Unavailable if it is still away at the deadline.
         """
         *_, last = self._watch(job_id, timeout, poll)  # the last one is finished
         return last
@@ -755,6 +786,9 @@ class Client:
             deadline = since + timeout
 
             def read() -> JobStatus:  # each read bounded by what is left (at least 1 s)
+                st = self._status(jid, within_s=max(1.0, deadline - time.monotonic()))
+                if st.state.finished or not self._ended_orphan(jid):
+                    return st
                 return self._status(jid, within_s=max(1.0, deadline - time.monotonic()))
 
             try:  # a finished job needs no watching (and no Redis)
@@ -768,6 +802,17 @@ class Client:
                 yield from watch(jid, read, wake, timeout=timeout, poll=poll, since=since)
 
         return statuses()
+
+    @_answers
+    def _ended_orphan(self, jid: uuid.UUID) -> bool:
+        """In embedded mode, end the job now if its process on this host has ended, as
+        ``reap`` would (:func:`worker.service.end_orphan`): nothing else will run it, and
+        a watcher would wait for it until its timeout. Whether it was ended."""
+        if not self.settings.embedded:
+            return False
+        from worker.service import end_orphan
+
+        return end_orphan(self.rt, jid) is not None
 
     @_answers
     def result(self, job_id: uuid.UUID | str) -> JobResult:
@@ -787,7 +832,11 @@ class Client:
 
     @_answers
     def delete_asset(
-        self, asset_id: uuid.UUID | str, *, cancel: bool = False, timeout: float = 60.0
+        self,
+        asset_id: uuid.UUID | str,
+        *,
+        cancel: bool = False,
+        timeout: float = DELETE_WAIT_S,
     ) -> AssetDeleted:
         """Delete an asset for good: the asset, its versions, its jobs and their parts,
         in one transaction. Refused (:class:`~schemas.errors.Conflict`, nothing deleted)
@@ -887,7 +936,8 @@ class Client:
         """Parts of version ``b`` against version ``a``: added, removed, kept, moved."""
         from worker import history
 
-        return history.diff(self.rt, parse_id(asset_id, "asset"), a, b)
+        aid = parse_id(asset_id, "asset")
+        return history.diff(self.rt, aid, parse_version(a, "a"), parse_version(b, "b"))
 
     @_answers
     def revert(
@@ -896,13 +946,14 @@ class Client:
         """A new head version equal to ``version`` (same GLB and parts), parent the old head."""
         from worker import history
 
-        return history.revert(self.rt, parse_id(asset_id, "asset"), version, message)
+        aid = parse_id(asset_id, "asset")
+        return history.revert(self.rt, aid, parse_version(version), message)
 
     @_answers
     def manifest(self, asset_id: uuid.UUID | str, version: int | None = None) -> VersionManifest:
+        aid, number = parse_id(asset_id, "asset"), _version_or_head(version)
         with self.rt.db.session() as s:
-            v = repo.get_version(s, parse_id(asset_id, "asset"), version)
-            key = v.manifest_key
+            key = repo.get_version(s, aid, number).manifest_key
         return VersionManifest.model_validate_json(self.rt.blobs.get(key))
 
     @_answers
@@ -916,9 +967,9 @@ class Client:
         """Write a version (head by default) as GLB, OBJ or PLY, chosen by ``out``'s suffix."""
         out = Path(out)
         fmt = export_format(out, fmt)
+        aid, number = parse_id(asset_id, "asset"), _version_or_head(version)
         with self.rt.db.session() as s:
-            v = repo.get_version(s, parse_id(asset_id, "asset"), version)
-            mesh_key = v.mesh_key
+            mesh_key = repo.get_version(s, aid, number).mesh_key
         glb = self.rt.blobs.get(mesh_key)
         data = glb if fmt == "glb" else _convert_glb(glb, fmt)
         tmp = out.with_name(out.name + ".part")

@@ -43,6 +43,8 @@ def _default_home() -> Path:
 
 #: the longest stale time a reaper takes (about 31 years; a datetime cannot go much further)
 MAX_STALE_AFTER_S = 1e9
+#: how long an asset delete with ``cancel`` waits for its jobs to stop, by default
+DELETE_WAIT_S = 60.0
 
 
 def check_database_url(url: str) -> None:

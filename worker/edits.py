@@ -113,6 +113,7 @@ def _guidance_cloud(
 def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UUID) -> EditPlan:
     """Decide what the edit keeps and what it generates (see the module docstring)."""
     from worker.pipeline.edit import residual_of, sample_parts, to_frame
+    from worker.pipeline.sampling import surface_area
 
     _check_base_is_head(rt, request, base_id)
     number, manifest, placed = load_base(rt, base_id)
@@ -144,6 +145,13 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         clouds: list[PointCloud] = []
         labels: list[np.ndarray] = []
         for k, n in enumerate(regenerated):
+            if not surface_area(placed[n]) > 0.0:
+                part = manifest.parts[n]
+                raise InvalidRequest(
+                    f"part {part.index} ({part.part_id or 'no id'}) of version {number} has no "
+                    "surface area (its triangles are degenerate): there is nothing to "
+                    "regenerate it from; remove it instead"
+                )
             points = max(256, manifest.parts[n].points or 0)
             part_cloud = sample_parts([placed[n]], points, request.seed + k)
             clouds.append(part_cloud)
@@ -170,6 +178,12 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         plan.presegmented = np.concatenate(labels)
         return plan
 
+    if not any(surface_area(p) > 0.0 for p in placed):
+        raise InvalidRequest(
+            f"version {number} has no surface area (every triangle of its parts is "
+            "degenerate): it cannot be aligned to the guidance; generate a new asset from "
+            "the guidance instead"
+        )
     cloud, seconds, lift_record, refs = _guidance_cloud(rt, request, job_id)
     t0 = time.perf_counter()
     residual = residual_of(

@@ -1095,6 +1095,38 @@ def adopt_orphan(rt: Runtime, job_id: uuid.UUID) -> bool:
         return repo.adopt_job(s, job_id, runner, this_runner())
 
 
+def _orphan_error(runner: str, stage: str | None) -> ErrorInfo:
+    return ErrorInfo(
+        code=ErrorCode.internal,
+        message=f"its process ({runner}) ended before the job finished (an embedded job "
+        "runs in the process that submitted it); submit it again, with a new idempotency "
+        "key, to run it",
+        stage=stage,
+    )
+
+
+def end_orphan(rt: Runtime, job_id: uuid.UUID) -> str | None:
+    """End ``job_id`` now if it is an orphan (unfinished, and its embedded process on this
+    host has ended: nothing will run it): canceled if it was asked to stop, else failed,
+    saying so. Returns ``"canceled"`` or ``"failed"``, or None: not an orphan, or another
+    process adopted it or ended it first."""
+    from worker.processes import runner_alive, this_runner
+
+    with rt.db.session() as s:
+        try:
+            job = repo.get_job(s, job_id)
+        except NotFound:  # deleted with its asset meanwhile: nothing to end
+            return None
+        runner, stage, stop = job.runner, job.stage, job.cancel_requested
+        if runner is None or JobState(job.status).finished or runner_alive(runner) is not False:
+            return None
+        if not repo.adopt_job(s, job_id, runner, this_runner()):  # of several enders, one
+            return None
+        if stop:
+            return "canceled" if repo.cancel_job(s, job_id) else None
+        return "failed" if repo.fail_job(s, job_id, _orphan_error(runner, stage)) else None
+
+
 def reap(
     rt: Runtime,
     stale_after_s: float | None = None,
@@ -1115,12 +1147,14 @@ def reap(
 
     An embedded job whose process on this host has ended (:func:`orphaned`) is handled at
     once, however recently it moved: canceled if asked to stop, else failed, saying so.
+    One whose process on this host still runs is left to it (``"running"``).
 
-    Returns (job id, "requeued" | "failed" | "canceled" | "waiting" | "error: …") per job
-    found."""
+    Returns (job id, "requeued" | "failed" | "canceled" | "waiting" | "running" |
+    "error: …") per job found."""
     from datetime import timedelta
 
     from storage.models import utcnow
+    from worker.processes import runner_alive
 
     limit = rt.settings.stale_after_s if stale_after_s is None else stale_after_s
     if not 0 < limit <= MAX_STALE_AFTER_S:  # also refuses NaN; a negative one reaped all
@@ -1138,11 +1172,12 @@ def reap(
         found = repo.stale_jobs(s, cutoff)
         found += [repo.get_job(s, j) for j in lost.keys() - {j.id for j in found}]
         stale = [
-            (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested) for j in found
+            (j.id, j.attempts, j.stage, j.status, j.created_at, j.cancel_requested, j.runner)
+            for j in found
         ]
     depths: dict[str, int] = {}  # messages waiting per queue, asked once per reap
     unknown: dict[str, str] = {}  # queues the broker could not count: why
-    for job_id, attempts, stage, status, created, cancel_requested in stale:
+    for job_id, attempts, stage, status, created, cancel_requested, runner in stale:
         queued = status == JobState.queued.value
         if cancel_requested:  # asked to stop, and nothing runs it: stopped
             with rt.db.session() as s:
@@ -1150,20 +1185,13 @@ def reap(
                     out.append((job_id, "canceled"))
             continue
         if job_id in lost:
-            from worker.processes import this_runner
-
-            info = ErrorInfo(
-                code=ErrorCode.internal,
-                message=f"its process ({lost[job_id]}) ended before the job finished (an "
-                "embedded job runs in the process that submitted it); submit it again, with "
-                "a new idempotency key, to run it",
-                stage=stage,
-            )
-            with rt.db.session() as s:  # unless a retry adopted it meanwhile
-                if repo.adopt_job(s, job_id, lost[job_id], this_runner()) and repo.fail_job(
-                    s, job_id, info
-                ):
-                    out.append((job_id, "failed"))
+            if ended := end_orphan(rt, job_id):  # unless a retry adopted it meanwhile
+                out.append((job_id, ended))
+            continue
+        if runner is not None and runner_alive(runner):
+            # an embedded job whose process, on this host, still runs: slow, not lost (no
+            # broker could requeue it; cancel it to have it stopped)
+            out.append((job_id, "running"))
             continue
         if waiting is not None:
             queue = waits_on(rt, job_id, status, stage)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import stat
 import struct
 from pathlib import Path
@@ -30,8 +31,9 @@ def client(settings: Settings) -> Client:
     return Client(settings)
 
 
-def _glb(positions: np.ndarray, indices: list[int]) -> bytes:
-    """A one-mesh GLB: ``positions`` (n,3) float32 and a uint32 index accessor."""
+def _glb(positions: np.ndarray, indices: list[int], index_type: int = 5125) -> bytes:
+    """A one-mesh GLB: ``positions`` (n,3) float32 and a uint32 index accessor (declared
+    of component type ``index_type``)."""
     pos = np.asarray(positions, np.float32)
     idx = np.asarray(indices, np.uint32)
     binary = pos.tobytes() + idx.tobytes()
@@ -55,7 +57,7 @@ def _glb(positions: np.ndarray, indices: list[int]) -> bytes:
                 "min": pos.min(axis=0).tolist(),
                 "max": pos.max(axis=0).tolist(),
             },
-            {"bufferView": 1, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
+            {"bufferView": 1, "componentType": index_type, "count": len(idx), "type": "SCALAR"},
         ],
     }
     text = json.dumps(gltf).encode()
@@ -108,6 +110,72 @@ def test_an_imported_ply_whose_faces_point_past_its_vertices_is_refused(client: 
     with pytest.raises(InvalidPrompt, match="refers to vertex 500, but the mesh has 100"):
         client.import_mesh(ply.encode(), filename="bad.ply")
     assert client.assets() == []
+
+
+def _ply(rows: list[str], faces: int) -> bytes:
+    """An ascii PLY of 100 vertices whose header declares ``faces`` faces, then ``rows``."""
+    vertices = [f"{i % 10} {i // 10} {(i * 7) % 3}" for i in range(100)]
+    header = ["ply", "format ascii 1.0", "element vertex 100"]
+    header += [f"property float {c}" for c in "xyz"]
+    header += [f"element face {faces}", "property list uchar int vertex_indices", "end_header"]
+    return "\n".join([*header, *vertices, *rows]).encode()
+
+
+def test_an_imported_ply_whose_rows_disagree_with_its_header_is_refused(client: Client) -> None:
+    """trimesh read a row declaring 200 indices but holding 3 as a triangle, and a header
+    declaring more faces than the rows; import now reads PLY as upload does."""
+    assert client.import_mesh(_ply(["3 0 1 2", "4 3 4 5 6"], 2), filename="ok.ply").parts
+    for rows, faces, problem in [
+        (["3 0 1 2", "200 4 5 6", "3 7 8 9"], 3, "PLY face 1 is malformed: '200 4 5 6'"),
+        (["3 0 1 2", "200 4 5 6"], 2, "truncated PLY: header declares 2 faces, found 1"),
+        (["3 0 1 2", "3 4 5 6", "3 7 8 9"], 2, "PLY holds 1 more lines after the elements"),
+    ]:
+        with pytest.raises(InvalidPrompt, match=f"^bad.ply: .*{problem}"):
+            client.import_mesh(_ply(rows, faces), filename="bad.ply")
+    assert len(client.assets()) == 1
+
+
+def test_an_index_accessor_of_a_type_the_spec_forbids_is_refused(client: Client) -> None:
+    """Declared FLOAT, trimesh read the indices as floats and truncated them to vertex 0:
+    every face collapsed, and import made an asset that no edit could sample."""
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    problem = (
+        "mesh 0 primitive 0: its indices accessor 1 is SCALAR FLOAT; indices must be SCALAR "
+        "with component type UNSIGNED_BYTE, UNSIGNED_SHORT or UNSIGNED_INT"
+    )
+    bad = _glb(square, [0, 1, 2, 0, 2, 3], index_type=5126)
+    with pytest.raises(InvalidPrompt, match=f"^bad.glb: could not read .*: {problem}$"):
+        client.import_mesh(bad, filename="bad.glb")
+    with pytest.raises(InvalidPrompt, match=f"^could not read glb mesh: {problem}$"):
+        client.upload_prompt(bad, filename="bad.glb")
+    assert client.assets() == []
+
+
+def test_an_import_with_no_surface_is_refused_and_a_flat_component_merged(
+    client: Client,
+) -> None:
+    """A mesh of degenerate triangles, or a scene node scaled to zero, became parts that
+    every later edit failed on ("no surface area to sample")."""
+    import trimesh
+
+    line = "v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n"
+    with pytest.raises(InvalidPrompt, match=r"^flat\.obj: the mesh has no surface area"):
+        client.import_mesh(line.encode(), filename="flat.obj")
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box(), node_name="a")
+    squash = np.diag([0.0, 0.0, 0.0, 1.0])
+    scene.add_geometry(trimesh.creation.box(), node_name="b", transform=squash)
+    with pytest.raises(InvalidPrompt, match=r"scene node 'b' has no surface area \(its tr"):
+        client.import_mesh(scene.export(file_type="glb"), filename="squashed.glb")
+    assert client.assets() == []
+    # a box and, apart from it, a strip of degenerate triangles: one part, not two
+    box = trimesh.creation.box()
+    rows = [f"v {x} {y} {z}" for x, y, z in box.vertices]
+    rows += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in box.faces]
+    rows += [f"v {5 + i} 0 0" for i in range(40)]
+    rows += [f"f {9 + i} {10 + i} {11 + i}" for i in range(38)]
+    info = client.import_mesh("\n".join(rows).encode(), filename="strip.obj")
+    assert info.parts == 1
 
 
 def test_a_version_number_past_what_a_column_holds_is_not_found(
@@ -308,3 +376,84 @@ def test_a_generate_whose_out_fails_after_the_job_names_the_version_made(
         in err
         and f"`meshrag export {asset.asset_id} --version 1 --out FILE`" in err
     ), err
+
+
+def test_a_view_that_shows_no_object_is_refused_at_submit(client: Client) -> None:
+    """A blank or fully transparent view was refused only by the worker's lift: the job
+    failed and left an asset with no version behind."""
+    import io
+
+    from PIL import Image
+
+    def png(image: Image.Image) -> bytes:
+        buf = io.BytesIO()
+        image.save(buf, format="PNG")
+        return buf.getvalue()
+
+    blank = png(Image.new("RGB", (64, 64), "white"))
+    clear = png(Image.new("RGBA", (64, 64), (200, 30, 30, 0)))
+    for data, says in [
+        (blank, r"no pixel differs from the border colour by more than background_tole"),
+        (clear, "every pixel is more transparent than alpha_threshold=128"),
+    ]:
+        view = client.upload_image(data, view="front", filename="v.png")
+        request = GenerateRequest(prompt=client.image_prompt([view]))
+        with pytest.raises(InvalidPrompt, match=rf"^view 1 \(v\.png\) shows no object .*{says}"):
+            client.submit(request)
+    assert client.assets() == [] and client.jobs() == []
+    square = Image.new("RGB", (64, 64), "white")
+    square.paste((20, 20, 20), (20, 20, 44, 44))
+    view = client.upload_image(png(square), view="front", filename="sq.png")
+    client.validate(GenerateRequest(prompt=client.image_prompt([view])))  # an object: fine
+    loose = {"background_tolerance": 1.0}  # nothing is farther than 1 from the border
+    with pytest.raises(InvalidPrompt, match="shows no object to carve"):
+        client.validate(GenerateRequest(prompt=client.image_prompt([view]), lifter_config=loose))
+
+
+def test_a_version_number_that_is_not_an_integer_is_refused(client: Client, tmp_path: Path) -> None:
+    """True was read as version 1, 1.0 too, and "1" raised a TypeError from the compare."""
+    asset = client.import_mesh(two_boxes_obj(), filename="boxes.obj").asset_id
+    for bad in (True, 1.0, "1"):
+        calls = [
+            lambda v=bad: client.manifest(asset, v),
+            lambda v=bad: client.export(asset, tmp_path / "x.glb", version=v),
+            lambda v=bad: client.revert(asset, v),
+            lambda v=bad: client.diff(asset, v, 1),
+        ]
+        for call in calls:
+            with pytest.raises(InvalidRequest, match="must be a version number \\(an integer\\)"):
+                call()
+    assert client.manifest(asset, np.int64(1)).version == 1  # an integer, as numpy has it
+    assert [v.number for v in client.history(asset)] == [1]
+    assert not (tmp_path / "x.glb").exists()
+
+
+def test_an_edit_of_a_version_with_no_surface_says_which_part_or_version(
+    client: Client, chair_ply: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Assets imported before import refused flat parts: their edits failed with only
+    "mesh has no surface area to sample", which did not say the base was the cause."""
+    import trimesh
+
+    from worker.pipeline import importer
+    from worker.pipeline.types import MeshData
+
+    box = trimesh.creation.box()
+    solid = MeshData(np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64))
+    flat = MeshData(solid.vertices * [1.0, 0.0, 0.0], solid.faces)  # a line: no area
+    made = {}
+    for name, parts in [("one", [solid, flat]), ("none", [flat, flat])]:
+        monkeypatch.setattr(
+            importer, "split_parts", lambda *_, p=parts, **__: [(m, np.eye(4)) for m in p]
+        )
+        made[name] = client.import_mesh(two_boxes_obj(), filename=f"{name}.obj").asset_id
+    monkeypatch.undo()
+    prompt = client.upload_prompt(chair_ply)
+    for asset, guidance, says in [
+        (made["one"], PartOps(regenerate=["1"]), r"part 1 \([0-9a-f]+\) of version 1 has no sur"),
+        (made["none"], prompt, "version 1 has no surface area .*generate a new asset"),
+    ]:
+        st = client.wait(client.submit(EditRequest(asset_id=asset, guidance=guidance)), 120)
+        assert st.state is JobState.failed and st.error is not None
+        assert re.search(says, st.error.message), st.error.message
+        assert [v.number for v in client.history(asset)] == [1]

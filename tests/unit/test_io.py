@@ -631,7 +631,7 @@ def test_ply_face_index_out_of_range(fmt: str) -> None:
     box = trimesh.creation.box()
     faces = np.asarray(box.faces).copy()
     faces[4, 1] = 8
-    with pytest.raises(InvalidPrompt, match="PLY face refers to vertex 8, but there are 8"):
+    with pytest.raises(InvalidPrompt, match="PLY face refers to vertex 8, but the mesh has 8"):
         read_prompt(_ply(np.asarray(box.vertices), fmt=fmt, faces=faces), "ply")
 
 

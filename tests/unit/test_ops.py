@@ -24,11 +24,15 @@ def rt(settings: Settings) -> Runtime:
 
 
 def _job(rt: Runtime, prompt_path: Path) -> uuid.UUID:
-    """A queued job that no executor runs (inserted, not dispatched)."""
+    """A queued job that no executor runs (inserted, not dispatched), with no runner, as
+    a distributed submit leaves it (an embedded one names its process, which the reaper
+    leaves the job to while it lives)."""
     client = Client(rt.settings)
     client.rt = rt
     prompt = client.upload_prompt(prompt_path)
     job_id, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    with rt.db.session() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(runner=None))
     return job_id
 
 

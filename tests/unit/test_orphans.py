@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,43 @@ def test_a_retry_runs_the_job_its_ended_process_left_and_reap_ends_the_rest(
     assert f"its process ({runners[slow]}) ended before the job finished" in st.error.message
     assert client.reap() == []
     assert client.submit(request) == job  # finished: the same job, not run again
+
+
+def test_waiting_on_a_job_whose_process_ended_ends_it_at_once(
+    settings: Settings, home: Path
+) -> None:
+    """wait (and status --wait, and events) waited the whole timeout for it: nothing
+    would ever run it. A plain status read changes nothing (a retry may still adopt it)."""
+    client = Client(settings)
+    _, slow, keyed = _orphans(client, home)
+    assert client.status(slow).state is JobState.running  # a read is only a read
+    t0 = time.monotonic()
+    st = client.wait(slow, timeout=60)
+    assert time.monotonic() - t0 < 10
+    assert st.state is JobState.failed and st.error is not None
+    assert "ended before the job finished" in st.error.message
+    client.cancel(keyed)  # asked to stop: a watcher sees it canceled
+    (*_, last) = client.events(keyed, timeout=60)
+    assert last.state is JobState.canceled
+    assert client.reap() == []
+
+
+def test_reap_leaves_a_slow_embedded_job_to_its_live_process(
+    settings: Settings, chair_ply: Path
+) -> None:
+    """It failed a job that its process (on this host, alive) was still running."""
+    from worker import service
+
+    client = Client(settings)
+    prompt = client.upload_prompt(chair_ply)
+    job, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
+    assert service.plan(client.rt, job) == [0]  # running, in this (live) process
+    time.sleep(0.05)
+    assert client.reap(0.01) == [(job, "running")]
+    assert client.status(job).state is JobState.running
+    client.cancel(job)  # asked to stop, it is canceled by the next reap
+    time.sleep(0.05)
+    assert client.reap(0.01) == [(job, "canceled")]
 
 
 def test_runners_are_told_apart_by_host_pid_namespace_and_start_time() -> None:

@@ -24,13 +24,17 @@ from typing import Any
 
 import numpy as np
 
+from schemas.errors import InvalidPrompt
 from worker.pipeline.io import (
     MAX_ABS_COORDINATE,
     beyond_bound,
     face_index_problem,
+    gltf_accessor_problem,
     merge_frame,
     mesh_file_problem,
+    read_ply_mesh,
 )
+from worker.pipeline.sampling import surface_area
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -59,12 +63,25 @@ def load_mesh_file(data: bytes, fmt: str) -> Any:
 
     Vertices are kept as stored (no processing). ValueError for anything unreadable; for
     gzip-compressed bytes, a .gltf with external buffers or a binary STL whose length does
-    not match its triangle count it says so (``io.mesh_file_problem``).
+    not match its triangle count it says so (``io.mesh_file_problem``), and for a GLB/glTF
+    accessor of a type the spec does not allow (``io.gltf_accessor_problem``). A PLY is
+    read by the prompt reader (``io.read_ply_mesh``), which checks its rows against its
+    header.
     """
     import trimesh
 
     if not data:
         raise ValueError(f"empty file: the {fmt} mesh has 0 bytes")
+    if fmt == "ply":  # the prompt reader's checks (rows, counts, indices), not trimesh's
+        if problem := mesh_file_problem(data, fmt):  # gzip-compressed
+            raise ValueError(f"could not read the file as a ply mesh: {problem}")
+        try:
+            vertices, faces = read_ply_mesh(data)
+        except InvalidPrompt as exc:
+            raise ValueError(f"could not read the file as a ply mesh: {exc}") from None
+        return trimesh.Trimesh(vertices, faces, process=False, validate=False)
+    if problem := gltf_accessor_problem(data, fmt):
+        raise ValueError(f"could not read the file as a {fmt} mesh: {problem}")
     try:
         if fmt in SCENE_FORMATS:
             loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="scene")
@@ -108,12 +125,20 @@ def split_parts(
         path = Path(source)
         source = load_mesh_file(path.read_bytes(), import_format(path.name))
     if isinstance(source, trimesh.Scene):
-        nodes = _mesh_nodes(source)
+        named = _mesh_nodes(source)
+        nodes = [(m, t) for _, m, t in named]
         if len(nodes) >= 2:
-            for m, t in nodes:
+            for name, m, t in named:
                 if not np.all(np.isfinite(t)):
-                    raise ValueError("a scene node has a NaN/inf transform")
-                _checked(_placed(m, t))  # where the asset will hold it
+                    raise ValueError(f"scene node {name!r} has a NaN/inf transform")
+                placed = _checked(_placed(m, t))  # where the asset will hold it
+                if not surface_area(placed) > 0.0:
+                    squashed = "its transform scales it flat"
+                    why = squashed if surface_area(m) > 0.0 else "its triangles are degenerate"
+                    raise ValueError(
+                        f"scene node {name!r} has no surface area ({why}): a part must "
+                        "have a surface to be sampled, placed and edited"
+                    )
             return [(_checked(m), t) for m, t in nodes]
         flat = [_placed(m, t) for m, t in nodes]
         if not flat:
@@ -129,6 +154,8 @@ def split_parts(
     else:
         raise ValueError(f"cannot split a {type(source).__name__}: give a path, Scene or Trimesh")
     whole = _checked(whole)
+    if not surface_area(whole) > 0.0:
+        raise ValueError("the mesh has no surface area: every triangle is degenerate")
     identity = np.eye(4)
     return [(m, identity.copy()) for m in components(whole, min_face_share, max_parts)]
 
@@ -142,8 +169,9 @@ def components(
     part), in :func:`~worker.pipeline.io.merge_frame` so that huge coordinates (up to
     ±``MAX_ABS_COORDINATE``) do not overflow trimesh's rounding; the merged vertices keep
     their coordinates exactly. Components under ``min_face_share`` of the faces, and any
-    beyond the ``max_parts`` largest, are merged into their nearest kept component.
-    Returned in the order of their first face in ``mesh``.
+    beyond the ``max_parts`` largest, are merged into their nearest kept component, and so
+    are components with no surface area (degenerate triangles only). Returned in the order
+    of their first face in ``mesh``. ValueError if no component has a surface area.
     """
     import trimesh
 
@@ -165,9 +193,15 @@ def components(
     groups.sort(key=lambda g: int(g[0]))
     sizes = np.array([len(g) for g in groups])
     by_size = np.argsort(-sizes, kind="stable")
-    big = [int(i) for i in by_size if sizes[i] >= min_face_share * len(faces)][:max_parts]
+    tri = vertices[faces]  # (f,3,3): each component's area, summed from its faces'
+    face_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    flat = {i for i, g in enumerate(groups) if not face_area[g].sum() > 0}
+    if len(flat) == len(groups):
+        raise ValueError("the mesh has no surface area: every triangle is degenerate")
+    keep = [int(i) for i in by_size if i not in flat]
+    big = [i for i in keep if sizes[i] >= min_face_share * len(faces)][:max_parts]
     if not big:  # every component is tiny: keep the largest ones
-        big = [int(i) for i in by_size[:max_parts]]
+        big = keep[:max_parts]
     kept = set(big)
     members: dict[int, list[IntArray]] = {i: [groups[i]] for i in big}
     boxes = {}
@@ -221,9 +255,10 @@ def _submesh(vertices: FloatArray, faces: IntArray, face_index: IntArray) -> Mes
     return MeshData(np.ascontiguousarray(vertices[used]), inverse.reshape(-1, 3).astype(np.int64))
 
 
-def _mesh_nodes(scene: Any) -> list[tuple[MeshData, FloatArray]]:
-    """(geometry in its own frame, world transform (4,4)) of each triangle-mesh node of
-    ``scene``, sorted by node name; point clouds, paths and empty meshes are skipped."""
+def _mesh_nodes(scene: Any) -> list[tuple[str, MeshData, FloatArray]]:
+    """(node name, geometry in its own frame, world transform (4,4)) of each triangle-mesh
+    node of ``scene``, sorted by node name; point clouds, paths and empty meshes are
+    skipped."""
     import trimesh
 
     out = []
@@ -233,7 +268,7 @@ def _mesh_nodes(scene: Any) -> list[tuple[MeshData, FloatArray]]:
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
         mesh = MeshData(np.asarray(geom.vertices, np.float64), np.asarray(geom.faces, np.int64))
-        out.append((mesh, np.asarray(transform, np.float64).copy()))
+        out.append((str(node), mesh, np.asarray(transform, np.float64).copy()))
     return out
 
 

@@ -39,8 +39,10 @@ __all__ = [
     "CloudLimits",
     "beyond_bound",
     "detect_format",
+    "gltf_accessor_problem",
     "merge_frame",
     "mesh_file_problem",
+    "read_ply_mesh",
     "read_prompt",
     "validate_cloud",
 ]
@@ -363,26 +365,14 @@ def _read_ply(
     data: bytes, *, sample_points: int, seed: int, limits: CloudLimits, check: int | None
 ) -> PointCloud:
     fmt, elements, body = _parse_ply_header(data)
-    vertex = next((e for e in elements if e.name == "vertex"), None)
-    if vertex is None:
-        raise InvalidPrompt("PLY has no 'vertex' element")
-    names = [p.name for p in vertex.properties]
-    missing = [c for c in ("x", "y", "z") if c not in names]
-    if missing:
-        raise InvalidPrompt(f"PLY vertex element lacks properties {', '.join(missing)}")
-    face = next((e for e in elements if e.name == "face" and e.count > 0), None)
+    vertex, face = _ply_elements(elements)
     if face is None and vertex.count > limits.max_points:
         raise InvalidPrompt(
             f"prompt has {vertex.count} points; at most {limits.max_points} are accepted"
         )
     if face is not None:
         _check_sample_points(sample_points if check is None else check, limits)
-
-    if fmt == "":
-        columns, polygons = _read_ply_ascii(data[body:], elements, vertex, face)
-    else:
-        columns, polygons = _read_ply_binary(data, body, fmt, elements, vertex, face)
-
+    columns, polygons = _ply_body(data, fmt, elements, body, vertex, face)
     points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1)
     if face is not None:
         triangles = _triangulate(polygons, len(points))
@@ -392,6 +382,45 @@ def _read_ply(
     if all(c in columns for c in ("nx", "ny", "nz")):
         normals = np.stack([columns["nx"], columns["ny"], columns["nz"]], axis=1)
     return PointCloud(points, normals)
+
+
+def read_ply_mesh(data: bytes) -> tuple[FloatArray, IntArray]:
+    """A PLY mesh's vertices (v,3) float64 and its faces fan-triangulated (f,3) int64,
+    read by this module's reader, which checks what trimesh lets through: the element
+    counts against the rows, each row against the header, each index against the
+    vertices. InvalidPrompt for anything wrong, and for a PLY with no faces."""
+    fmt, elements, body = _parse_ply_header(data)
+    vertex, face = _ply_elements(elements)
+    if face is None:
+        raise InvalidPrompt("the PLY file holds no faces (it is a point cloud)")
+    columns, polygons = _ply_body(data, fmt, elements, body, vertex, face)
+    points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1)
+    return np.ascontiguousarray(points, np.float64), _triangulate(polygons, len(points))
+
+
+def _ply_elements(elements: list[_PlyElement]) -> tuple[_PlyElement, _PlyElement | None]:
+    """The vertex element (with x, y, z) and the face element (None if absent or empty)."""
+    vertex = next((e for e in elements if e.name == "vertex"), None)
+    if vertex is None:
+        raise InvalidPrompt("PLY has no 'vertex' element")
+    names = [p.name for p in vertex.properties]
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        raise InvalidPrompt(f"PLY vertex element lacks properties {', '.join(missing)}")
+    return vertex, next((e for e in elements if e.name == "face" and e.count > 0), None)
+
+
+def _ply_body(
+    data: bytes,
+    fmt: str,
+    elements: list[_PlyElement],
+    body: int,
+    vertex: _PlyElement,
+    face: _PlyElement | None,
+) -> tuple[dict[str, FloatArray], Polygons]:
+    if fmt == "":
+        return _read_ply_ascii(data[body:], elements, vertex, face)
+    return _read_ply_binary(data, body, fmt, elements, vertex, face)
 
 
 def _triangulate(polygons: Polygons, n_vertices: int) -> IntArray:
@@ -404,7 +433,7 @@ def _triangulate(polygons: Polygons, n_vertices: int) -> IntArray:
         if low < 0 or high >= n_vertices:
             bad = low if low < 0 else high
             raise InvalidPrompt(
-                f"PLY face refers to vertex {bad}, but there are {n_vertices} vertices"
+                f"PLY face refers to vertex {bad}, but the mesh has {n_vertices} vertices"
             )
         for j in range(1, group.shape[1] - 1):
             triangles.append(group[:, [0, j, j + 1]])
@@ -900,6 +929,86 @@ def _external_buffers(data: bytes) -> list[str]:
     return [u for u in uris if isinstance(u, str) and not u.startswith("data:")]
 
 
+#: glTF accessor component types by code (the spec's names)
+_GLTF_COMPONENTS = {
+    5120: "BYTE",
+    5121: "UNSIGNED_BYTE",
+    5122: "SHORT",
+    5123: "UNSIGNED_SHORT",
+    5125: "UNSIGNED_INT",
+    5126: "FLOAT",
+}
+#: what a triangle primitive's accessors may be: (attribute, type, component types)
+_GLTF_INDICES = ("indices", "SCALAR", (5121, 5123, 5125))
+_GLTF_POSITION = ("POSITION", "VEC3", (5126,))
+#: POSITION component types KHR_mesh_quantization adds
+_GLTF_QUANTIZED = (5120, 5121, 5122, 5123)
+#: primitive modes with triangles (TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN); 4 is default
+_GLTF_TRIANGLE_MODES = (4, 5, 6)
+
+
+def _gltf_document(data: bytes, fmt: str) -> dict[str, Any] | None:
+    """The JSON of a .gltf, or of a .glb's first chunk; None when it cannot be read (the
+    loader then reports it)."""
+    raw = data
+    if fmt == "glb":
+        if len(data) < 20 or data[:4] != b"glTF" or data[16:20] != b"JSON":
+            return None
+        (length,) = struct.unpack_from("<I", data, 12)
+        raw = data[20 : 20 + length]
+    try:
+        document = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return document if isinstance(document, dict) else None
+
+
+def gltf_accessor_problem(data: bytes, fmt: str) -> str | None:
+    """What is wrong with a GLB/glTF triangle primitive whose index or position accessor
+    is missing, or of a type or component type the spec does not allow (trimesh reads an
+    index buffer declared FLOAT as floats and truncates them to vertex 0: every face
+    collapses), or None."""
+    document = _gltf_document(data, fmt) if fmt in ("glb", "gltf") else None
+    if document is None:
+        return None
+    accessors = document.get("accessors")
+    accessors = accessors if isinstance(accessors, list) else []
+    quantized = "KHR_mesh_quantization" in (document.get("extensionsUsed") or [])
+    meshes = document.get("meshes")
+    for m, mesh in enumerate(meshes if isinstance(meshes, list) else []):
+        primitives = mesh.get("primitives") if isinstance(mesh, dict) else None
+        for p, primitive in enumerate(primitives if isinstance(primitives, list) else []):
+            if not isinstance(primitive, dict):
+                continue
+            if primitive.get("mode", 4) not in _GLTF_TRIANGLE_MODES:
+                continue  # points and lines: not read as faces
+            attributes = primitive.get("attributes")
+            attributes = attributes if isinstance(attributes, dict) else {}
+            for name, kind, allowed in (_GLTF_INDICES, _GLTF_POSITION):
+                index = primitive.get(name) if name == "indices" else attributes.get(name)
+                if index is None and name == "indices":
+                    continue  # non-indexed: vertices in order
+                where = f"mesh {m} primitive {p}"
+                if not isinstance(index, int) or not 0 <= index < len(accessors):
+                    return (
+                        f"{where}: its {name} accessor {index!r} is not one of the file's "
+                        f"{len(accessors)} accessors"
+                    )
+                accessor = accessors[index] if isinstance(accessors[index], dict) else {}
+                component, shape = accessor.get("componentType"), accessor.get("type")
+                ok = allowed + (_GLTF_QUANTIZED if quantized and name == "POSITION" else ())
+                if shape != kind or component not in ok:
+                    named = _GLTF_COMPONENTS.get(component) if isinstance(component, int) else None
+                    got = named or repr(component)
+                    *rest, last = (_GLTF_COMPONENTS[c] for c in ok)
+                    want = f"{', '.join(rest)} or {last}" if rest else last
+                    return (
+                        f"{where}: its {name} accessor {index} is {shape} {got}; {name} "
+                        f"must be {kind} with component type {want}"
+                    )
+    return None
+
+
 def mesh_file_problem(data: bytes, fmt: str) -> str | None:
     """Why a ``fmt`` mesh file cannot be read, for files trimesh misreports (it says "no
     faces" or raises a TypeError), or None: gzip-compressed bytes, a .gltf whose buffers
@@ -944,6 +1053,8 @@ def _load_trimesh(data: bytes, fmt: str) -> trimesh.Trimesh:
     merge) runs in :func:`merge_frame`, where huge coordinates do not overflow it."""
     import trimesh
 
+    if problem := gltf_accessor_problem(data, fmt):
+        raise InvalidPrompt(f"could not read {fmt} mesh: {problem}")
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for bad bytes, some cryptic

@@ -9,6 +9,13 @@ from worker.pipeline.types import FloatArray, IntArray, MeshData
 _EPS = 1e-9
 
 
+def surface_area(mesh: MeshData) -> float:
+    """The total area of ``mesh``'s triangles (NaN if a vertex is not finite)."""
+    tri = mesh.vertices[mesh.faces]  # (f,3,3)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+
+
 def sample_mesh(mesh: MeshData, n: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
     """Area-weighted surface samples: (points (n,3), face normals (n,3))."""
     tri = mesh.vertices[mesh.faces]  # (f,3,3)

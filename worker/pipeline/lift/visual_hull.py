@@ -46,23 +46,46 @@ Mask = NDArray[np.bool_]
 WORK_SIDE = 256
 
 
-def silhouette(
+def object_pixels(
     rgba: NDArray[np.uint8], alpha_threshold: int = 128, background_tolerance: float = 0.08
 ) -> Mask:
-    """rgba : (h,w,4) uint8 -> (h,w) bool, True on the object."""
-    from scipy import ndimage
-
+    """rgba : (h,w,4) uint8 -> (h,w) bool, True where a pixel is the object: by alpha
+    (at least ``alpha_threshold``) when the image has transparency, else by colour (farther
+    than ``background_tolerance``, 0..1, from the border's median colour). numpy only: the
+    client checks views with it at submit."""
     if rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"rgba must be (h,w,4), got {rgba.shape}")
     alpha = rgba[..., 3]
     if alpha.min() < 255:
-        mask = alpha >= alpha_threshold
-    else:
-        rgb = rgba[..., :3].astype(np.float64) / 255.0
-        border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
-        background = np.median(border, axis=0)
-        distance = np.linalg.norm(rgb - background, axis=-1) / math.sqrt(3)
-        mask = distance > background_tolerance
+        return np.asarray(alpha >= alpha_threshold)
+    rgb = rgba[..., :3].astype(np.float64) / 255.0
+    border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
+    background = np.median(border, axis=0)
+    distance = np.linalg.norm(rgb - background, axis=-1) / math.sqrt(3)
+    return np.asarray(distance > background_tolerance)
+
+
+def empty_view_problem(rgba: NDArray[np.uint8], config: VisualHullConfig) -> str | None:
+    """Why a view shows no object to carve with ``config``, or None: no pixel of it is
+    the object (:func:`object_pixels`)."""
+    if object_pixels(rgba, config.alpha_threshold, config.background_tolerance).any():
+        return None
+    if rgba[..., 3].min() < 255:
+        return f"every pixel is more transparent than alpha_threshold={config.alpha_threshold}"
+    return (
+        "no pixel differs from the border colour by more than "
+        f"background_tolerance={config.background_tolerance:g} (a blank image?)"
+    )
+
+
+def silhouette(
+    rgba: NDArray[np.uint8], alpha_threshold: int = 128, background_tolerance: float = 0.08
+) -> Mask:
+    """rgba : (h,w,4) uint8 -> (h,w) bool, True on the object: :func:`object_pixels`,
+    less specks (components under 0.05% of the image) when there are several."""
+    from scipy import ndimage
+
+    mask = object_pixels(rgba, alpha_threshold, background_tolerance)
     labels, n = ndimage.label(mask)
     if n > 1:
         sizes = np.bincount(labels.ravel(), minlength=n + 1)
