@@ -24,7 +24,7 @@ from schemas.requests import EditRequest, PartOps
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobRef
-from worker.pipeline.types import MeshData, PointCloud
+from worker.pipeline.types import FloatArray, MeshData, PointCloud
 
 
 @dataclass
@@ -186,14 +186,18 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
         )
     cloud, seconds, lift_record, refs = _guidance_cloud(rt, request, job_id)
     t0 = time.perf_counter()
+    hull = _base_hull(request, placed)
     residual = residual_of(
         placed,
         cloud,
         threshold=request.explained,
         min_points=request.min_residual_points,
         seed=request.seed,
+        hull=hull,
     )
     seconds["align"] = time.perf_counter() - t0
+    if hull is not None:
+        record["base_hull_points"] = len(hull)
     alignment = residual.alignment.transform
     record.update(
         alignment=alignment.tolist(),
@@ -216,6 +220,32 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
             cloud.subset(residual.residual), np.linalg.inv(alignment).astype(np.float64)
         )
     return plan
+
+
+def _base_hull(request: EditRequest, placed: list[MeshData]) -> FloatArray | None:
+    """For image guidance carved by ``visual_hull``: the base's own visual hull from the
+    directions of the guidance's known views (:func:`worker.pipeline.edit.base_hull`),
+    points in the asset's frame; None for other guidance (nothing to add)."""
+    from worker.pipeline.cameras import VIEWS
+    from worker.pipeline.edit import base_hull
+    from worker.pipeline.lift import LIFTERS, lifter_for
+
+    guidance = request.guidance
+    if not isinstance(guidance, ImagePrompt):
+        return None
+    name = lifter_for("image", request.lifter).name
+    if name != "visual_hull":
+        return None
+    directions = []
+    for v in guidance.views:
+        if v.camera is not None:
+            directions.append((v.camera.azimuth, v.camera.elevation))
+        elif v.view is not None and v.view in VIEWS:  # "unknown" is a guess: not carved
+            directions.append(VIEWS[v.view])
+    lifter = LIFTERS.cached(name, request.lifter_config)
+    return base_hull(
+        placed, directions, lambda views: lifter.lift_images(views, request.seed), seed=request.seed
+    )
 
 
 def _check_base_is_head(rt: Any, request: EditRequest, base_id: uuid.UUID) -> None:

@@ -13,7 +13,18 @@ from storage.models import AssetVersion, Job
 from worker import service
 from worker.client import Client
 from worker.config import Settings
-from worker.pipeline.edit import align_base, drop_specks, explained, residual_of, sample_parts
+from worker.pipeline.cameras import VIEWS
+from worker.pipeline.edit import (
+    align_base,
+    base_hull,
+    drop_specks,
+    explained,
+    residual_of,
+    sample_parts,
+    silhouette_views,
+)
+from worker.pipeline.lift import ImageView, VisualHullConfig
+from worker.pipeline.lift.visual_hull import VisualHullLifter
 from worker.pipeline.retrieve import apply_transform
 from worker.pipeline.samples import chair, chair_boxes, sample_surface, write_ply
 from worker.pipeline.types import MeshData, PointCloud
@@ -95,6 +106,70 @@ def test_residual_is_what_the_base_does_not_explain() -> None:
     d, _ = cKDTree(missing).query(guidance.points[r.residual])
     assert np.median(d) < 0.02  # the residual lies on the missing parts
     assert 0.2 < r.residual_share < 0.8
+
+
+def _apron_table() -> list[MeshData]:
+    """A table (Y up) whose top rests on four aprons between its legs, normalized as the
+    renders are (box centre at 0, longest side 1): the space under the top is enclosed,
+    so no silhouette carves it. Its parts: top, four legs, four aprons."""
+    w, d, h, t, leg, apron = 1.0, 0.6, 0.7, 0.04, 0.06, 0.15
+    boxes = [((0.0, h, 0.0), (w, h + t, d))]
+    boxes += [((x, 0.0, z), (x + leg, h, z + leg)) for x in (0.0, w - leg) for z in (0.0, d - leg)]
+    for z0, z1 in ((0.0, 0.02), (d - 0.02, d)):  # along x, at the front and the back
+        boxes.append(((leg, h - apron, z0), (w - leg, h, z1)))
+    for x0, x1 in ((0.0, 0.02), (w - 0.02, w)):  # along z, at the sides
+        boxes.append(((x0, h - apron, leg), (x1, h, d - leg)))
+    centre = np.array([w / 2, (h + t) / 2, d / 2])
+    return [
+        _box_mesh(tuple((np.asarray(lo) - centre) / w), tuple((np.asarray(hi) - centre) / w))
+        for lo, hi in boxes
+    ]
+
+
+FRONT_TOP_LEFT = [VIEWS["front"], VIEWS["top"], VIEWS["left"]]
+
+
+def _lifted(meshes: list[MeshData]) -> PointCloud:
+    """What image guidance of ``meshes`` (front, top and left, with their cameras) lifts
+    to with visual_hull: its surface sampled, with normals."""
+    return sample_parts([_carved(silhouette_views(meshes, FRONT_TOP_LEFT))], 8192, seed=3)
+
+
+def _carved(views: list[ImageView]) -> MeshData:
+    return VisualHullLifter(VisualHullConfig()).lift_images(views, 0).world_surface()
+
+
+def test_the_base_hull_explains_what_no_silhouette_carves() -> None:
+    """Image guidance of an unchanged apron table: its visual hull fills the enclosed
+    space under the top, which the base's surface does not explain (a fifth of the points
+    were residual, and became parts); the base's own hull from the same directions does.
+    A vase added on top is still residual, and only it."""
+    table = _apron_table()
+    guidance = _lifted(table)
+    before = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0)
+    assert before.residual_share > 0.1
+    hull = base_hull(
+        table, FRONT_TOP_LEFT, lambda v: VisualHullLifter(VisualHullConfig()).lift_images(v, 0)
+    )
+    assert len(hull) == 16384
+    after = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0, hull=hull)
+    assert after.residual_share < 0.01
+    top = 0.37  # the table top's upper face, normalized
+    vase = _box_mesh((-0.05, top, -0.05), (0.05, top + 0.2, 0.05))  # on its middle
+    guidance = _lifted([*table, vase])
+    added = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0, hull=hull)
+    alone = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0)
+    on_vase = guidance.points[:, 1] > top + 0.03  # clear of the top
+    found = np.count_nonzero(added.residual & on_vase)
+    assert found > 100 and found >= 0.9 * np.count_nonzero(alone.residual & on_vase)
+    assert np.all(guidance.points[added.residual, 1] > top - 0.02)  # nothing under the top
+    assert np.count_nonzero(alone.residual & ~on_vase) > 500  # which the hull explains
+
+
+def test_a_base_hull_of_nothing_is_empty() -> None:
+    lift = lambda v: VisualHullLifter(VisualHullConfig()).lift_images(v, 0)  # noqa: E731
+    assert base_hull([], FRONT_TOP_LEFT, lift).shape == (0, 3)
+    assert base_hull(_apron_table(), [], lift).shape == (0, 3)
 
 
 # -- edit jobs ----------------------------------------------------------------------------
@@ -182,6 +257,49 @@ def _edit_with_the_chair_elsewhere(
     m1, m2 = client.manifest(aid, 1), client.manifest(aid, 2)
     assert m2.edit is not None and m2.edit["alignment_start"] == "box"
     return aid, m1, m2
+
+
+def test_an_image_edit_of_an_unchanged_object_adds_next_to_nothing(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Views of the very object version 1 was made from: the base's surface left the
+    enclosed space under the top unexplained, and the edit added parts there (7 here; 16
+    to 24 on real tables, chairs and a teapot); the base's hull explains that space."""
+    from worker import edits
+    from worker.pipeline.render import to_png
+
+    table = _apron_table()
+    first = client.wait(
+        client.submit(GenerateRequest(prompt=_cloud_prompt(client, sample_parts(table, 8192, 0)))),
+        120,
+    )
+    assert first.state is JobState.succeeded and first.result is not None, first.error
+    asset, parts = first.result.asset_id, first.result.parts
+    views = [
+        client.upload_image(
+            to_png(v.rgba),
+            camera={
+                "azimuth": v.camera.azimuth,
+                "elevation": v.camera.elevation,
+                "ortho_scale": v.camera.ortho_scale,
+            },
+            filename=f"view{n}.png",
+        )
+        for n, v in enumerate(silhouette_views(table, FRONT_TOP_LEFT))
+    ]
+    added = {}
+    for hull in ("with", "without"):
+        if hull == "without":  # as before: the base's surface alone
+            monkeypatch.setattr(edits, "_base_hull", lambda *_: None)
+        request = EditRequest(
+            asset_id=asset, base_version=1, branch=True, guidance=client.image_prompt(views)
+        )
+        st = client.wait(client.submit(request), 120)
+        assert st.state is JobState.succeeded and st.result is not None, st.error
+        added[hull] = st.result.parts - parts
+        edit = client.manifest(asset, st.result.version).edit or {}
+        assert edit.get("base_hull_points") == (16384 if hull == "with" else None)
+    assert added["with"] <= 1 and added["without"] >= 4
 
 
 def test_guidance_in_another_frame_leaves_the_version_in_the_assets_frame(

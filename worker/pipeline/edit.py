@@ -18,11 +18,21 @@ or given as points):
    sample spacings) smaller than ``min_points`` are noise along the base's boundary, not
    new geometry.
 4. What remains is the residual ``P_res``: it is segmented and generated like a prompt.
+
+Guidance lifted from silhouettes (the ``visual_hull`` lifter) holds more than the edited
+object: silhouettes cannot carve a concavity no view sees through (under a table top,
+between a teapot's spout and body), so such a hull is fat where the object is hollow, and
+that fat is not near the base's surface. :func:`base_hull` carves the *base's* own
+silhouettes from the same view directions with the same lifter; what that hull covers is
+what the views cannot tell from the base, so step 2 counts it as explained too. What the
+views do show differently (a part added, seen in at least one silhouette) lies outside it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +47,9 @@ from worker.pipeline.retrieve import (
 )
 from worker.pipeline.sampling import sample_mesh
 from worker.pipeline.types import FloatArray, MeshData, PointCloud
+
+if TYPE_CHECKING:
+    from worker.pipeline.lift import ImageView, LiftResult
 
 BoolArray = NDArray[np.bool_]
 
@@ -153,6 +166,64 @@ def drop_specks(points: FloatArray, keep: BoolArray, min_points: int) -> BoolArr
     return out
 
 
+def silhouette_views(
+    parts: list[MeshData], directions: list[tuple[float, float]], size: int = 256
+) -> list[ImageView]:
+    """The placed ``parts`` seen along each (azimuth, elevation) of ``directions``
+    (degrees, each once): their silhouettes rendered orthographically into (size,size)
+    RGBA (alpha 255 on them), each with its explicit camera, all framed on the parts'
+    box (one scale, one centre): views a lifter reads in the parts' own frame."""
+    from dataclasses import replace
+
+    from worker.pipeline.cameras import framing_camera
+    from worker.pipeline.lift import ImageView
+    from worker.pipeline.render import render
+
+    if not parts:
+        return []
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    mesh = MeshData(
+        np.concatenate([p.vertices for p in parts]),
+        np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)]),
+    )
+    middle, sides = aabb(mesh.vertices)
+    extent = float(np.max(sides))
+    if not extent > 0:
+        return []
+    centre = (float(middle[0]), float(middle[1]), float(middle[2]))
+    views = []
+    for az, el in dict.fromkeys(directions):
+        camera = replace(framing_camera((az, el), size, extent=extent), center=centre)
+        rgba = np.zeros((size, size, 4), np.uint8)
+        rgba[render(mesh, camera, "silhouette")] = 255
+        views.append(ImageView(rgba, camera, "camera", True))
+    return views
+
+
+def base_hull(
+    parts: list[MeshData],
+    directions: list[tuple[float, float]],
+    lift: Callable[[list[ImageView]], LiftResult],
+    *,
+    size: int = 256,
+    samples: int = 16384,
+    seed: int = 0,
+) -> FloatArray:
+    """Points (n,3) on the visual hull of the placed ``parts``, in their frame: their
+    :func:`silhouette_views` along ``directions`` carved (or, from one view, inflated) by
+    ``lift``, the lifter that lifted the guidance; ``samples`` points, area-weighted.
+    (0,3) when there is no direction or nothing to carve."""
+    views = silhouette_views(parts, directions, size)
+    if not views:
+        return np.zeros((0, 3))
+    try:
+        surface = lift(views).world_surface()
+        points, _ = sample_mesh(surface, samples, np.random.default_rng(seed))
+    except ValueError:  # silhouettes too thin to carve, or nothing left: no hull
+        return np.zeros((0, 3))
+    return points
+
+
 @dataclass(frozen=True)
 class Residual:
     """alignment; explained, residual : (n,) bool over the guidance points."""
@@ -181,14 +252,19 @@ def residual_of(
     min_points: int = 48,
     seed: int = 0,
     samples: int = 4096,
+    hull: FloatArray | None = None,
 ) -> Residual:
     """The paper's steps 1–3: align the base (its placed parts) to the guidance, mask what
-    it explains, drop specks. The base's dense surface samples are 4 × ``samples``."""
+    it explains, drop specks. The base's dense surface samples are 4 × ``samples``.
+    ``hull``: points (k,3) in the base's frame that explain guidance too (the base's own
+    visual hull, :func:`base_hull`), moved by the same alignment."""
     base = sample_parts(placed_parts, samples, seed)
     diag = float(np.linalg.norm(aabb(guidance.points)[1]))
     alignment = align_base(base, guidance, settled=threshold * diag)
     aligned = [place(p, alignment.transform) for p in placed_parts]
     dense = sample_parts(aligned, 4 * samples, seed + 1).points
+    if hull is not None and len(hull):
+        dense = np.concatenate([dense, apply_transform(hull, alignment.transform)])
     mask = explained(guidance.points, dense, threshold)
     residual = drop_specks(guidance.points, ~mask, min_points)
     return Residual(alignment, mask, residual)
