@@ -13,6 +13,7 @@ from schemas.errors import (
     InvalidRequest,
     MeshragError,
     NotFound,
+    Orphaned,
     Unavailable,
     UnknownPlugin,
 )
@@ -56,6 +57,7 @@ __all__ = [
     "JobStatus",
     "MeshragError",
     "NotFound",
+    "Orphaned",
     "PartManifest",
     "PartOps",
     "PointCloudPrompt",

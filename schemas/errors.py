@@ -58,6 +58,17 @@ class Conflict(MeshragError):
     code = ErrorCode.conflict
 
 
+class Orphaned(Conflict):
+    """An embedded job whose process (on this host) ended before the job finished:
+    nothing will run it, so waiting for it would wait out the timeout. The job is left as
+    it is: the same request with the same idempotency key, submitted again, runs it in the
+    submitting process; ``reap`` ends it (failed)."""
+
+    def __init__(self, message: str, *, job_id: object = None) -> None:
+        super().__init__(message)
+        self.job_id = job_id
+
+
 class GenerationFailed(MeshragError):
     code = ErrorCode.generation_failed
 

@@ -33,6 +33,7 @@ from schemas.errors import (
     InvalidRequest,
     MeshragError,
     NotFound,
+    Orphaned,
     Unavailable,
 )
 from schemas.jobs import JobEvent, JobResult, JobState, JobStatus
@@ -81,6 +82,10 @@ def parse_id(value: uuid.UUID | str, what: str) -> uuid.UUID:
             f"{what} id {str(value)[:80]!r} is not an id: expected a UUID such as "
             "3f2a9c1e-8b4d-4e1f-9a0b-2c3d4e5f6a7b"
         ) from None
+
+
+#: what :meth:`Client._empty_view` says of an image not checked yet with a setting
+UNCHECKED = ""
 
 
 def parse_version(value: object, what: str = "version") -> int:
@@ -208,6 +213,9 @@ class Client:
         self._celery_lock = threading.Lock()  # a web server's threads share one Client
         # (blob key, format) this client parsed and validated at upload: no need to re-read
         self._validated: set[tuple[str, str]] = set()
+        #: (image blob key, alpha_threshold, background_tolerance) -> why visual_hull sees
+        #: no object in it, or None: checked once per image and setting, not per submit
+        self._empty_views: dict[tuple[str, int, float], str | None] = {}
 
     @property
     def settings(self) -> Settings:
@@ -252,9 +260,10 @@ class Client:
         if view is not None and view not in VIEW_LABELS:
             raise InvalidPrompt(f"unknown view {view!r}; known views: {', '.join(VIEW_LABELS)}")
         data, name = self._source(source, filename, "an image", "image")
-        self._check_image(data, name)
+        rgba = self._check_image(data, name)
         ref = put_blob(self.rt, data, "application/octet-stream")
         self._validated.add((ref.key, "image"))
+        self._empty_view(ref.key, rgba, None)  # with the default settings, while decoded
         try:
             spec = CameraSpec.model_validate(camera) if isinstance(camera, dict) else camera
             return ImageViewRef(blob=ref, view=view, camera=spec, filename=name)  # type: ignore[arg-type]
@@ -284,6 +293,22 @@ class Client:
             return read_image(data, ImageLimits.within(self.settings.max_prompt_bytes), name=name)
         except ValueError as exc:
             raise InvalidPrompt(str(exc)) from exc
+
+    def _empty_view(self, key: str, rgba: Any, config: Any) -> str | None:
+        """Why the image ``key`` shows visual_hull (``config``, None: the default) no
+        object (:func:`~worker.pipeline.lift.visual_hull.empty_view_problem`), or None;
+        remembered per image and setting. Without ``rgba`` (not decoded),
+        :data:`UNCHECKED` when it has not been checked with this setting yet."""
+        from worker.pipeline.lift import VisualHullConfig
+        from worker.pipeline.lift.visual_hull import empty_view_problem
+
+        config = config or VisualHullConfig()
+        seen = (key, config.alpha_threshold, config.background_tolerance)
+        if seen not in self._empty_views:
+            if rgba is None:
+                return UNCHECKED
+            self._empty_views[seen] = empty_view_problem(rgba, config)
+        return self._empty_views[seen]
 
     def _validate_edit(self, request: EditRequest) -> uuid.UUID:
         """An edit's plugins, guidance and base; returns the base version's id."""
@@ -323,7 +348,6 @@ class Client:
         images are stored and decode, and each shows an object the visual hull can carve;
         a text the template library cannot match is refused."""
         from worker.pipeline.lift import VisualHullConfig, lifter_for
-        from worker.pipeline.lift.visual_hull import empty_view_problem
 
         spec = lifter_for(prompt.kind, lifter)
         config = spec.parse_config(lifter_config)
@@ -331,19 +355,20 @@ class Client:
             # silhouettes to carve: each view must show something (else an empty asset)
             hull = config if isinstance(config, VisualHullConfig) else None
             for n, view in enumerate(prompt.views):
-                if (view.blob.key, "image") in self._validated and hull is None:
-                    continue
-                try:
-                    data = self.rt.blobs.get(view.blob)
-                except NotFound as exc:
-                    raise InvalidPrompt(
-                        f"view {n + 1}: image blob {view.blob.key} is not stored; "
-                        "upload it with upload_image first"
-                    ) from exc
-                name = view.filename or f"view {n + 1}"
-                rgba = self._check_image(data, name)
-                self._validated.add((view.blob.key, "image"))
-                if hull is not None and (problem := empty_view_problem(rgba, hull)):
+                name, key = view.filename or f"view {n + 1}", view.blob.key
+                problem = self._empty_view(key, None, hull) if hull is not None else None
+                if (key, "image") not in self._validated or problem == UNCHECKED:
+                    try:
+                        data = self.rt.blobs.get(view.blob)
+                    except NotFound as exc:
+                        raise InvalidPrompt(
+                            f"view {n + 1}: image blob {key} is not stored; "
+                            "upload it with upload_image first"
+                        ) from exc
+                    rgba = self._check_image(data, name)
+                    self._validated.add((key, "image"))
+                    problem = self._empty_view(key, rgba, hull) if hull is not None else None
+                if problem:
                     raise InvalidPrompt(
                         f"view {n + 1} ({name}) shows no object to carve: {problem}"
                     )
@@ -748,8 +773,9 @@ class Client:
 
         Woken by the job's events (:mod:`worker.events`), and reading the database at least
         every ``poll`` seconds. In embedded mode, a job whose process on this host has
-        ended is ended (failed, or canceled if it was asked to stop) as ``reap`` would, and
-        returned at once: nothing else would run it. A database that stops answering
+        ended raises :class:`~schemas.errors.Orphaned` at once (nothing will run it; the
+        job is left for a retry with its idempotency key to run, or ``reap`` to end). A
+        database that stops answering
         meanwhile (a restart, a failover) is asked again every ``poll`` seconds (at least
         0.5) until ``timeout``: the job runs on, and its status is read when the database
         is back. Unavailable if it is still away at the deadline.
@@ -787,9 +813,9 @@ class Client:
 
             def read() -> JobStatus:  # each read bounded by what is left (at least 1 s)
                 st = self._status(jid, within_s=max(1.0, deadline - time.monotonic()))
-                if st.state.finished or not self._ended_orphan(jid):
-                    return st
-                return self._status(jid, within_s=max(1.0, deadline - time.monotonic()))
+                if not st.state.finished and self.settings.embedded:
+                    self._check_not_orphaned(jid)
+                return st
 
             try:  # a finished job needs no watching (and no Redis)
                 first = read()
@@ -804,15 +830,20 @@ class Client:
         return statuses()
 
     @_answers
-    def _ended_orphan(self, jid: uuid.UUID) -> bool:
-        """In embedded mode, end the job now if its process on this host has ended, as
-        ``reap`` would (:func:`worker.service.end_orphan`): nothing else will run it, and
-        a watcher would wait for it until its timeout. Whether it was ended."""
-        if not self.settings.embedded:
-            return False
-        from worker.service import end_orphan
+    def _check_not_orphaned(self, jid: uuid.UUID) -> None:
+        """:class:`~schemas.errors.Orphaned` if the job's embedded process, on this host,
+        has ended before it (:func:`worker.service.orphan_runner`): nothing will run it."""
+        from worker.service import orphan_runner
 
-        return end_orphan(self.rt, jid) is not None
+        runner = orphan_runner(self.rt, jid)
+        if runner is not None:
+            raise Orphaned(
+                f"job {jid} will not finish: its process ({runner}) ended before it did (an "
+                "embedded job runs in the process that submitted it); submit the same "
+                "request with the same idempotency key to run it in this process, or reap "
+                "to end it",
+                job_id=jid,
+            )
 
     @_answers
     def result(self, job_id: uuid.UUID | str) -> JobResult:
@@ -892,6 +923,11 @@ class Client:
                 try:
                     st = self.wait(job, timeout=max(0.0, deadline - time.monotonic()))
                 except NotFound:
+                    continue
+                except Orphaned:  # its process ended while this call waited: stop it here
+                    with self.rt.db.session() as s:
+                        if repo.cancel_job(s, job) and job not in canceled:
+                            canceled.append(job)
                     continue
                 except TimeoutError:
                     raise _not_stopped(aid, job, time.monotonic() - start, canceled) from None

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from schemas.blobs import BlobRef
 from schemas.errors import InvalidPrompt, InvalidRequest
-from schemas.fields import AssetName, Message, Text
+from schemas.fields import MAX_MESSAGE_CHARS, AssetName, Message, Text
 from schemas.results import PartManifest, VersionDiff, VersionInfo, VersionManifest
 from storage import repo
 from storage.blobs import put_many
@@ -108,7 +108,7 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
     anything is written.
     """
     from worker.pipeline.assemble import export_scene, mesh_to_ply, place
-    from worker.pipeline.importer import import_format, load_mesh_file, split_parts
+    from worker.pipeline.importer import flat_nodes, import_format, load_mesh_file, split_parts
 
     limit = rt.settings.max_prompt_bytes
     if len(data) > limit:
@@ -120,7 +120,9 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
         fmt = import_format(filename)
         if not data:
             raise ValueError(f"{filename} is empty (0 bytes)")
-        parts = split_parts(load_mesh_file(data, fmt))
+        loaded = load_mesh_file(data, fmt)
+        parts = split_parts(loaded)
+        left_out = flat_nodes(loaded) if fmt in ("glb", "gltf") else []
     except ValueError as exc:
         message = str(exc)
         raise InvalidPrompt(message if filename in message else f"{filename}: {message}") from None
@@ -150,6 +152,12 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
         "vertices": sum(len(m.vertices) for m in placed),
         "source": Path(filename).name,
     }
+    message = f"import {Path(filename).name}"
+    if left_out:  # said where history shows it: the file had more nodes than the asset
+        stats["left_out_nodes"] = len(left_out)
+        shown = [repr(n)[:80] for n in left_out[:5]]  # repr: no control character
+        more = ", …" if len(left_out) > 5 else ""
+        message += f" ({len(left_out)} node(s) with no surface left out: {', '.join(shown)}{more})"
     with rt.db.session() as s:
         asset = repo.create_asset(s, name if name is not None else Path(filename).stem[:200])
         asset_id = asset.id
@@ -179,7 +187,7 @@ def import_mesh(rt: Runtime, data: bytes, filename: str, name: str | None = None
             job_id=None,
             write_blobs=write_blobs,
             stats=stats,
-            message=f"import {Path(filename).name}",
+            message=message[:MAX_MESSAGE_CHARS],
             expected_head=None,
         )
         return version_info(s, version, None)

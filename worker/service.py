@@ -1086,13 +1086,12 @@ def orphaned(session: Any) -> dict[uuid.UUID, str]:
 def adopt_orphan(rt: Runtime, job_id: uuid.UUID) -> bool:
     """Make this process the runner of ``job_id`` if it is an orphan (its embedded process
     ended before it finished); whether it was (then this process must run it)."""
-    from worker.processes import runner_alive, this_runner
+    from worker.processes import this_runner
 
-    with rt.db.session() as s:
-        job = repo.get_job(s, job_id)
-        runner = job.runner
-        if runner is None or JobState(job.status).finished or runner_alive(runner) is not False:
-            return False
+    runner = orphan_runner(rt, job_id)
+    if runner is None:
+        return False
+    with rt.db.session() as s:  # of several adopters, one wins
         return repo.adopt_job(s, job_id, runner, this_runner())
 
 
@@ -1106,26 +1105,38 @@ def _orphan_error(runner: str, stage: str | None) -> ErrorInfo:
     )
 
 
-def end_orphan(rt: Runtime, job_id: uuid.UUID) -> str | None:
-    """End ``job_id`` now if it is an orphan (unfinished, and its embedded process on this
-    host has ended: nothing will run it): canceled if it was asked to stop, else failed,
-    saying so. Returns ``"canceled"`` or ``"failed"``, or None: not an orphan, or another
-    process adopted it or ended it first."""
-    from worker.processes import runner_alive, this_runner
+def orphan_runner(rt: Runtime, job_id: uuid.UUID) -> str | None:
+    """The runner of ``job_id`` if the job is an orphan (unfinished, and its embedded
+    process on this host has ended: nothing will run it), else None. Changes nothing."""
+    from worker.processes import runner_alive
 
     with rt.db.session() as s:
-        try:
-            job = repo.get_job(s, job_id)
-        except NotFound:  # deleted with its asset meanwhile: nothing to end
-            return None
-        runner, stage, stop = job.runner, job.stage, job.cancel_requested
+        job = repo.get_job(s, job_id)
+        runner = job.runner
         if runner is None or JobState(job.status).finished or runner_alive(runner) is not False:
             return None
+        return str(runner)
+
+
+def end_orphan(rt: Runtime, job_id: uuid.UUID) -> str | None:
+    """End ``job_id`` now if it is an orphan (:func:`orphan_runner`): canceled if it was
+    asked to stop, else failed, saying so. Returns ``"canceled"`` or ``"failed"``, or None:
+    not an orphan, or another process adopted it or ended it first."""
+    from worker.processes import this_runner
+
+    try:
+        runner = orphan_runner(rt, job_id)
+    except NotFound:  # deleted with its asset meanwhile: nothing to end
+        return None
+    if runner is None:
+        return None
+    with rt.db.session() as s:
         if not repo.adopt_job(s, job_id, runner, this_runner()):  # of several enders, one
             return None
-        if stop:
+        job = repo.get_job(s, job_id)
+        if job.cancel_requested:
             return "canceled" if repo.cancel_job(s, job_id) else None
-        return "failed" if repo.fail_job(s, job_id, _orphan_error(runner, stage)) else None
+        return "failed" if repo.fail_job(s, job_id, _orphan_error(runner, job.stage)) else None
 
 
 def reap(
@@ -1148,7 +1159,7 @@ def reap(
 
     An embedded job whose process on this host has ended (:func:`orphaned`) is handled at
     once, however recently it moved: canceled if asked to stop, else failed, saying so.
-    One whose process on this host still runs is left to it (``"running"``).
+    A running one whose process on this host still runs is left to it (``"running"``).
 
     Returns (job id, "requeued" | "failed" | "canceled" | "waiting" | "running" |
     "error: …") per job found."""
@@ -1189,9 +1200,9 @@ def reap(
             if ended := end_orphan(rt, job_id):  # unless a retry adopted it meanwhile
                 out.append((job_id, ended))
             continue
-        if runner is not None and runner_alive(runner):
-            # an embedded job whose process, on this host, still runs: slow, not lost (no
-            # broker could requeue it; cancel it to have it stopped)
+        if not queued and runner is not None and runner_alive(runner):
+            # a running embedded job whose process, on this host, still runs it: slow, not
+            # lost (no broker could requeue it; cancel it to have it stopped)
             out.append((job_id, "running"))
             continue
         if waiting is not None:

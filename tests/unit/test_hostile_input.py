@@ -151,23 +151,33 @@ def test_an_index_accessor_of_a_type_the_spec_forbids_is_refused(client: Client)
     assert client.assets() == []
 
 
-def test_an_import_with_no_surface_is_refused_and_a_flat_component_merged(
+def test_an_import_with_no_surface_is_refused_and_flat_pieces_left_out(
     client: Client,
 ) -> None:
     """A mesh of degenerate triangles, or a scene node scaled to zero, became parts that
-    every later edit failed on ("no surface area to sample")."""
+    every later edit failed on ("no surface area to sample"). A mesh with no surface at all
+    is refused; a flat piece beside real ones is merged (a component) or left out, and
+    said so (a scene node: hidden helpers are scaled to zero)."""
     import trimesh
 
     line = "v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n"
     with pytest.raises(InvalidPrompt, match=r"^flat\.obj: the mesh has no surface area"):
         client.import_mesh(line.encode(), filename="flat.obj")
+    squash = np.diag([0.0, 0.0, 0.0, 1.0])
+    hidden = trimesh.Scene()
+    for name in ("a", "b"):
+        hidden.add_geometry(trimesh.creation.box(), node_name=name, transform=squash)
+    with pytest.raises(InvalidPrompt, match=r"^hidden\.glb: the mesh has no surface area"):
+        client.import_mesh(hidden.export(file_type="glb"), filename="hidden.glb")
+    assert client.assets() == []
     scene = trimesh.Scene()
     scene.add_geometry(trimesh.creation.box(), node_name="a")
-    squash = np.diag([0.0, 0.0, 0.0, 1.0])
-    scene.add_geometry(trimesh.creation.box(), node_name="b", transform=squash)
-    with pytest.raises(InvalidPrompt, match=r"scene node 'b' has no surface area \(its tr"):
-        client.import_mesh(scene.export(file_type="glb"), filename="squashed.glb")
-    assert client.assets() == []
+    moved = trimesh.transformations.translation_matrix([3.0, 0.0, 0.0])
+    scene.add_geometry(trimesh.creation.icosphere(), node_name="c", transform=moved)
+    scene.add_geometry(trimesh.creation.box(), node_name="b\x1b[2J", transform=squash)
+    info = client.import_mesh(scene.export(file_type="glb"), filename="squashed.glb")
+    assert info.parts == 2
+    assert info.message == "import squashed.glb (1 node(s) with no surface left out: 'b\\x1b[2J')"
     # a box and, apart from it, a strip of degenerate triangles: one part, not two
     box = trimesh.creation.box()
     rows = [f"v {x} {y} {z}" for x, y, z in box.vertices]
@@ -378,7 +388,9 @@ def test_a_generate_whose_out_fails_after_the_job_names_the_version_made(
     ), err
 
 
-def test_a_view_that_shows_no_object_is_refused_at_submit(client: Client) -> None:
+def test_a_view_that_shows_no_object_is_refused_at_submit(
+    client: Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A blank or fully transparent view was refused only by the worker's lift: the job
     failed and left an asset with no version behind."""
     import io
@@ -404,10 +416,18 @@ def test_a_view_that_shows_no_object_is_refused_at_submit(client: Client) -> Non
     square = Image.new("RGB", (64, 64), "white")
     square.paste((20, 20, 20), (20, 20, 44, 44))
     view = client.upload_image(png(square), view="front", filename="sq.png")
-    client.validate(GenerateRequest(prompt=client.image_prompt([view])))  # an object: fine
+    read: list[str] = []
+    get = client.rt.blobs.get
+    monkeypatch.setattr(client.rt.blobs, "get", lambda ref: read.append(ref.key) or get(ref))
+    for _ in range(2):  # an object: fine, checked at upload (default settings), not again
+        client.validate(GenerateRequest(prompt=client.image_prompt([view])))
+    assert read == []
     loose = {"background_tolerance": 1.0}  # nothing is farther than 1 from the border
-    with pytest.raises(InvalidPrompt, match="shows no object to carve"):
-        client.validate(GenerateRequest(prompt=client.image_prompt([view]), lifter_config=loose))
+    for _ in range(2):  # another setting: the image is read again, once
+        with pytest.raises(InvalidPrompt, match="shows no object to carve"):
+            request = GenerateRequest(prompt=client.image_prompt([view]), lifter_config=loose)
+            client.validate(request)
+    assert read == [view.blob.key]
 
 
 def test_a_version_number_that_is_not_an_integer_is_refused(client: Client, tmp_path: Path) -> None:

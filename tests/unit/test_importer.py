@@ -99,3 +99,16 @@ def test_unreadable_mesh_files_say_why() -> None:
     gltf = trimesh.exchange.gltf.export_gltf(box)["model.gltf"]  # buffers in other files
     with pytest.raises(ValueError, match=r"external buffer files .*upload a \.glb"):
         load_mesh_file(gltf, "gltf")
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-9, 1e-12, 1e-60])
+def test_a_tiny_mesh_keeps_its_vertices_through_the_merge(scale: float) -> None:
+    """trimesh merges vertices closer than 1e-8 (absolute): a sphere 1e-9 across became
+    one vertex (256 garbage parts before; "no surface area" after the area check)."""
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    vertices = (np.asarray(sphere.vertices) + np.array([5.0, -3.0, 1.0])) * scale  # off 0
+    corners = vertices[np.asarray(sphere.faces).ravel()]  # every triangle its own corners
+    faces = np.arange(len(corners), dtype=np.int64).reshape(-1, 3)
+    (part,) = components(MeshData(corners, faces))
+    assert (len(part.vertices), part.n_faces) == (162, 320)
+    assert {tuple(v) for v in part.vertices} <= {tuple(v) for v in vertices}  # as given

@@ -843,3 +843,38 @@ def test_lone_npz_array_with_another_name_is_not_taken_as_points(name: str) -> N
         buffer = io.BytesIO()
         np.savez(buffer, **{accepted: points})
         np.testing.assert_allclose(read_prompt(buffer.getvalue(), "npz").points, points)
+
+
+@pytest.mark.parametrize("encoding", ["binary", "ascii"])
+def test_a_ply_mesh_with_face_colours_reads_as_trimesh_reads_it(encoding: str) -> None:
+    """Per-face colours beside the index list (MeshLab writes them) sent every face
+    through the entry-by-entry walk: 1.3M faces took 6 s to import instead of 1.6 s."""
+    import trimesh
+
+    from worker.pipeline.io import read_ply_mesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    mesh.visual.face_colors = np.random.default_rng(0).integers(0, 255, (len(mesh.faces), 4))
+    data = mesh.export(file_type="ply", encoding=encoding)
+    vertices, faces = read_ply_mesh(data)
+    np.testing.assert_array_equal(faces, mesh.faces)
+    np.testing.assert_allclose(vertices, mesh.vertices, rtol=1e-6, atol=1e-7)
+    if encoding == "binary":  # and a cut one is still refused, naming where it ends
+        with pytest.raises(InvalidPrompt, match="truncated PLY: header declares 1280 faces"):
+            read_ply_mesh(data[:-30])
+
+
+def test_a_binary_ply_of_triangles_and_quads_with_colours_is_walked() -> None:
+    from worker.pipeline.io import read_ply_mesh
+
+    header = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\n"
+        b"property float y\nproperty float z\nelement face 2\nproperty uchar red\n"
+        b"property list uchar int vertex_indices\nproperty uchar blue\nend_header\n"
+    )
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], "<f4")
+    body = vertices.tobytes()
+    body += bytes([7, 3]) + np.array([0, 1, 4], "<i4").tobytes() + bytes([9])
+    body += bytes([7, 4]) + np.array([0, 1, 2, 3], "<i4").tobytes() + bytes([9])
+    _, faces = read_ply_mesh(header + body)
+    assert sorted(map(tuple, faces.tolist())) == [(0, 1, 2), (0, 1, 4), (0, 2, 3)]

@@ -13,9 +13,10 @@ from typing import Any
 
 import pytest
 
-from schemas import GenerateRequest, JobState
+from schemas import GenerateRequest, JobState, Orphaned
 from storage import repo
 from worker import processes
+from worker.cli import main
 from worker.client import Client
 from worker.config import Settings
 
@@ -82,23 +83,26 @@ def test_a_retry_runs_the_job_its_ended_process_left_and_reap_ends_the_rest(
     assert client.submit(request) == job  # finished: the same job, not run again
 
 
-def test_waiting_on_a_job_whose_process_ended_ends_it_at_once(
+def test_waiting_on_a_job_whose_process_ended_says_so_at_once(
     settings: Settings, home: Path
 ) -> None:
     """wait (and status --wait, and events) waited the whole timeout for it: nothing
-    would ever run it. A plain status read changes nothing (a retry may still adopt it)."""
+    would ever run it. Now they raise Orphaned at once and leave the job as it is, so a
+    retry with its idempotency key still runs it here."""
     client = Client(settings)
-    _, slow, keyed = _orphans(client, home)
-    assert client.status(slow).state is JobState.running  # a read is only a read
-    t0 = time.monotonic()
-    st = client.wait(slow, timeout=60)
-    assert time.monotonic() - t0 < 10
-    assert st.state is JobState.failed and st.error is not None
-    assert "ended before the job finished" in st.error.message
-    client.cancel(keyed)  # asked to stop: a watcher sees it canceled
-    (*_, last) = client.events(keyed, timeout=60)
-    assert last.state is JobState.canceled
-    assert client.reap() == []
+    request, slow, keyed = _orphans(client, home)
+    unfinished = (JobState.queued, JobState.running)
+    for job in (slow, keyed):
+        t0 = time.monotonic()
+        with pytest.raises(Orphaned, match=f"job {job} will not finish: its process"):
+            client.wait(job, timeout=60)
+        with pytest.raises(Orphaned):
+            list(client.events(job, timeout=60))
+        assert time.monotonic() - t0 < 10
+        assert client.status(job).state in unfinished  # left as it was
+    assert main(["status", slow, "--wait", "--timeout", "60"]) == 2
+    assert client.wait(client.submit(request), timeout=120).state is JobState.succeeded
+    assert [(str(j), a) for j, a in client.reap()] == [(slow, "failed")]
 
 
 def test_reap_leaves_a_slow_embedded_job_to_its_live_process(
@@ -111,8 +115,10 @@ def test_reap_leaves_a_slow_embedded_job_to_its_live_process(
     prompt = client.upload_prompt(chair_ply)
     job, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole"))
     assert service.plan(client.rt, job) == [0]  # running, in this (live) process
+    # never dispatched (interrupted between insert and dispatch): no thread has it
+    stuck, _ = client._insert_job(GenerateRequest(prompt=prompt, segmenter="whole", seed=1))
     time.sleep(0.05)
-    assert client.reap(0.01) == [(job, "running")]
+    assert sorted(client.reap(0.01)) == sorted([(job, "running"), (stuck, "failed")])
     assert client.status(job).state is JobState.running
     client.cancel(job)  # asked to stop, it is canceled by the next reap
     time.sleep(0.05)

@@ -3,7 +3,8 @@
 Two ways to find the parts, in this order:
 
 - **scene nodes** — a GLB/glTF with two or more triangle-mesh nodes gives one part per node:
-  the node's geometry as stored (its own frame) and the node's world transform (4,4);
+  the node's geometry as stored (its own frame) and the node's world transform (4,4); a
+  node with no surface area where it is placed (:func:`flat_nodes`) is left out;
 - **connected components** — anything else (one node, or OBJ/PLY/STL/OFF) is flattened to
   one mesh in its world frame, its coincident vertices merged (in a centred, scaled frame
   for huge coordinates: ``io.merge_frame``), and split into the components
@@ -126,19 +127,15 @@ def split_parts(
         source = load_mesh_file(path.read_bytes(), import_format(path.name))
     if isinstance(source, trimesh.Scene):
         named = _mesh_nodes(source)
-        nodes = [(m, t) for _, m, t in named]
+        for name, m, t in named:
+            if not np.all(np.isfinite(t)):
+                raise ValueError(f"scene node {name!r} has a NaN/inf transform")
+            _checked(_placed(m, t))  # where the asset will hold it
+        hidden = set(flat_nodes(source))
+        nodes = [(m, t) for name, m, t in named if name not in hidden]
+        if not nodes and named:
+            raise ValueError("the mesh has no surface area: every triangle is degenerate")
         if len(nodes) >= 2:
-            for name, m, t in named:
-                if not np.all(np.isfinite(t)):
-                    raise ValueError(f"scene node {name!r} has a NaN/inf transform")
-                placed = _checked(_placed(m, t))  # where the asset will hold it
-                if not surface_area(placed) > 0.0:
-                    squashed = "its transform scales it flat"
-                    why = squashed if surface_area(m) > 0.0 else "its triangles are degenerate"
-                    raise ValueError(
-                        f"scene node {name!r} has no surface area ({why}): a part must "
-                        "have a surface to be sampled, placed and edited"
-                    )
             return [(_checked(m), t) for m, t in nodes]
         flat = [_placed(m, t) for m, t in nodes]
         if not flat:
@@ -253,6 +250,17 @@ def _submesh(vertices: FloatArray, faces: IntArray, face_index: IntArray) -> Mes
     """The faces ``face_index`` with only the vertices they use, renumbered."""
     used, inverse = np.unique(faces[face_index], return_inverse=True)
     return MeshData(np.ascontiguousarray(vertices[used]), inverse.reshape(-1, 3).astype(np.int64))
+
+
+def flat_nodes(scene: Any) -> list[str]:
+    """The triangle-mesh nodes of ``scene`` with no surface area where the asset would hold
+    them (every triangle degenerate, or a transform that scales the node flat: the usual
+    way to hide a helper object), by name: :func:`split_parts` leaves them out."""
+    out = []
+    for name, mesh, transform in _mesh_nodes(scene):
+        if np.all(np.isfinite(transform)) and not surface_area(_placed(mesh, transform)) > 0.0:
+            out.append(name)
+    return out
 
 
 def _mesh_nodes(scene: Any) -> list[tuple[str, MeshData, FloatArray]]:

@@ -60,6 +60,8 @@ MIN_RELATIVE_WIDTH = 1e-9
 #: trimesh merges vertices by rounding coordinates × 1e8 to int64, which overflows beyond
 #: |coordinate| ≈ 9.2e10; merges run in a frame where no |coordinate| exceeds this
 _MERGE_SAFE = 1e9
+#: below this distance of every vertex from the box centre, a mesh is merged scaled up
+_MERGE_TINY = 1e-4
 
 
 @dataclass(frozen=True)
@@ -228,15 +230,21 @@ def merge_frame(vertices: FloatArray) -> tuple[FloatArray, float]:
     trimesh merges vertices (``merge_vertices``, ``process``) by rounding coordinates × 1e8
     to int64, which overflows beyond |coordinate| ≈ 9.2e10 and merges every vertex into
     one. ``(vertices - centre) / scale`` has no |coordinate| above ``_MERGE_SAFE`` (1e9).
+    Its tolerance is absolute (1e-8), so it also merges every vertex of a mesh a few 1e-8
+    across: one under ``_MERGE_TINY`` (1e-4) from its box centre is scaled up to about 1.
     vertices : (v,3) finite float. The identity (zeros, 1.0) when they already fit, so
     ordinary meshes merge exactly as before; else the bounding box's centre and a power of
     two (dividing and multiplying by it is exact).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
-    if vertices.size == 0 or float(np.max(np.abs(vertices))) <= _MERGE_SAFE:
+    if vertices.size == 0:
         return np.zeros(3), 1.0
     centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
     largest = float(np.max(np.abs(vertices - centre)))
+    if 0.0 < largest < _MERGE_TINY:  # a tiny mesh: its size about 1 (a power of two)
+        return centre, 2.0 ** math.floor(math.log2(largest))
+    if float(np.max(np.abs(vertices))) <= _MERGE_SAFE:
+        return np.zeros(3), 1.0
     scale = 2.0 ** math.ceil(math.log2(largest / _MERGE_SAFE)) if largest > _MERGE_SAFE else 1.0
     return centre, scale
 
@@ -642,19 +650,16 @@ def _binary_polygons(
 ) -> tuple[int, Polygons]:
     """Read the index list of a face-like element: (end offset, polygons by size).
 
-    Fast path: a single list property whose entries all have the same length (triangles or
-    quads), read as one structured array. Anything else is walked entry by entry.
+    Fast path: one list property (the indices; scalars beside it, such as a face's colour,
+    are allowed) whose entries all have the same length (triangles or quads), read as one
+    structured array. Anything else is walked entry by entry.
     """
     keep = _face_list_name(element)
-    if len(element.properties) == 1 and element.count > 0:
-        prop = element.properties[0]
-        assert prop.count_dtype is not None
-        count_code = np.dtype(order + prop.count_dtype)
-        if offset + count_code.itemsize > len(data):
-            raise _truncated(element, 0)
-        size = int(np.frombuffer(data, count_code, 1, offset)[0])
-        if size >= 0:
-            entry = np.dtype([("n", count_code), ("v", order + prop.dtype, (size,))])
+    lists = [p for p in element.properties if p.count_dtype is not None]
+    if len(lists) == 1 and lists[0].name == keep and element.count > 0:
+        entry = _fixed_entry(data, offset, order, element)
+        if entry is not None:
+            size = entry["v"].shape[0]
             fit = min(element.count, (len(data) - offset) // entry.itemsize)
             table = np.frombuffer(data, dtype=entry, count=fit, offset=offset)
             if (table["n"] == size).all():
@@ -664,6 +669,29 @@ def _binary_polygons(
                 return offset + entry.itemsize * element.count, [indices]
     offset, _, kept = _binary_walk(data, offset, order, element, keep)
     return offset, _group_polygons(kept)
+
+
+def _fixed_entry(data: bytes, offset: int, order: str, element: _PlyElement) -> np.dtype | None:
+    """The structured dtype of ``element``'s entries if each list holds as many items as
+    the first entry's (its list field ``n``, its items ``v``; scalars ``s<k>``), or None
+    (a negative first count). Raises if the data ends before the first entry's count."""
+    fields: list[tuple[Any, ...]] = []
+    before = 0  # bytes of the scalars before the list, in the first entry
+    size: int | None = None
+    for k, prop in enumerate(element.properties):
+        if prop.count_dtype is None:
+            fields.append((f"s{k}", order + prop.dtype))
+            if size is None:
+                before += np.dtype(prop.dtype).itemsize
+            continue
+        count_code = np.dtype(order + prop.count_dtype)
+        if offset + before + count_code.itemsize > len(data):
+            raise _truncated(element, 0)
+        size = int(np.frombuffer(data, count_code, 1, offset + before)[0])
+        if size < 0:
+            return None
+        fields += [("n", count_code), ("v", order + prop.dtype, (size,))]
+    return np.dtype(fields)
 
 
 def _binary_walk(
@@ -922,7 +950,7 @@ def _external_buffers(data: bytes) -> list[str]:
     """The external files (``uri`` not a ``data:`` URI) a .gltf's buffers refer to."""
     try:
         document = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):  # nested past the stack
         return []  # not JSON: trimesh reports it
     buffers = document.get("buffers") if isinstance(document, dict) else None
     uris = [b.get("uri") for b in buffers or [] if isinstance(b, dict)]
@@ -958,7 +986,7 @@ def _gltf_document(data: bytes, fmt: str) -> dict[str, Any] | None:
         raw = data[20 : 20 + length]
     try:
         document = json.loads(raw)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
     return document if isinstance(document, dict) else None
 

@@ -51,27 +51,48 @@ def object_pixels(
 ) -> Mask:
     """rgba : (h,w,4) uint8 -> (h,w) bool, True where a pixel is the object: by alpha
     (at least ``alpha_threshold``) when the image has transparency, else by colour (farther
-    than ``background_tolerance``, 0..1, from the border's median colour). numpy only: the
-    client checks views with it at submit."""
+    than ``background_tolerance``, 0..1, from the border's median colour)."""
     if rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"rgba must be (h,w,4), got {rgba.shape}")
     alpha = rgba[..., 3]
     if alpha.min() < 255:
         return np.asarray(alpha >= alpha_threshold)
     rgb = rgba[..., :3].astype(np.float64) / 255.0
-    border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
-    background = np.median(border, axis=0)
-    distance = np.linalg.norm(rgb - background, axis=-1) / math.sqrt(3)
+    distance = np.linalg.norm(rgb - _border_colour(rgba) / 255.0, axis=-1) / math.sqrt(3)
     return np.asarray(distance > background_tolerance)
+
+
+def _border_colour(rgba: NDArray[np.uint8]) -> FloatArray:
+    """The median colour (3,) of the image's border pixels, 0..255."""
+    rgb = rgba[..., :3]
+    border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]]).astype(np.float64)
+    out: FloatArray = np.median(border, axis=0)
+    return out
+
+
+#: rows of an image looked at in one step when searching it for an object pixel
+_ROWS_PER_STEP = 64
 
 
 def empty_view_problem(rgba: NDArray[np.uint8], config: VisualHullConfig) -> str | None:
     """Why a view shows no object to carve with ``config``, or None: no pixel of it is
-    the object (:func:`object_pixels`)."""
-    if object_pixels(rgba, config.alpha_threshold, config.background_tolerance).any():
-        return None
-    if rgba[..., 3].min() < 255:
+    the object (:func:`object_pixels`). numpy only, and cheap: the client checks views
+    with it at submit. It stops at the first object pixel, and compares colours as
+    integers a few rows at a time (a 4096² image is not copied as floats)."""
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise ValueError(f"rgba must be (h,w,4), got {rgba.shape}")
+    alpha = rgba[..., 3]
+    if alpha.min() < 255:
+        if bool((alpha >= config.alpha_threshold).any()):
+            return None
         return f"every pixel is more transparent than alpha_threshold={config.alpha_threshold}"
+    background = _border_colour(rgba)
+    # distance > tolerance  <=>  squared distance (0..255 units) > (tolerance·255·√3)²
+    limit = (config.background_tolerance * 255.0 * math.sqrt(3)) ** 2
+    for top in range(0, rgba.shape[0], _ROWS_PER_STEP):
+        rows = rgba[top : top + _ROWS_PER_STEP, :, :3].astype(np.float32) - background
+        if bool((np.einsum("hwc,hwc->hw", rows, rows) > limit).any()):
+            return None
     return (
         "no pixel differs from the border colour by more than "
         f"background_tolerance={config.background_tolerance:g} (a blank image?)"
