@@ -24,7 +24,7 @@ from schemas.requests import EditRequest, PartOps
 from schemas.results import PartManifest, VersionManifest
 from storage import repo
 from storage.blobs import BlobRef
-from worker.pipeline.types import FloatArray, MeshData, PointCloud
+from worker.pipeline.types import MeshData, PointCloud
 
 
 @dataclass
@@ -198,6 +198,7 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
     seconds["align"] = time.perf_counter() - t0
     if hull is not None:
         record["base_hull_points"] = len(hull)
+        record["base_hull_used"] = residual.hull_used
     alignment = residual.alignment.transform
     record.update(
         alignment=alignment.tolist(),
@@ -222,10 +223,11 @@ def plan_edit(rt: Any, job_id: uuid.UUID, request: EditRequest, base_id: uuid.UU
     return plan
 
 
-def _base_hull(request: EditRequest, placed: list[MeshData]) -> FloatArray | None:
+def _base_hull(request: EditRequest, placed: list[MeshData]) -> PointCloud | None:
     """For image guidance carved by ``visual_hull``: the base's own visual hull from the
     directions of the guidance's known views (:func:`worker.pipeline.edit.base_hull`),
-    points in the asset's frame; None for other guidance (nothing to add)."""
+    points with normals in the asset's frame; None for other guidance, or no hull. Its
+    time counts in the edit's ``align`` seconds (about that of the guidance's lift)."""
     from worker.pipeline.cameras import VIEWS
     from worker.pipeline.edit import base_hull
     from worker.pipeline.lift import LIFTERS, lifter_for

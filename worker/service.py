@@ -1024,6 +1024,7 @@ def _edit_summary(edit: dict[str, Any], new_parts: int) -> dict[str, Any]:
         "regenerated",
         "added_points",
         "base_hull_points",
+        "base_hull_used",
     )
     return {k: edit[k] for k in keys if k in edit} | {
         "kept": [k["part_id"] for k in edit.get("kept", [])],

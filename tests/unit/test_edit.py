@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import uuid
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from worker.pipeline.edit import (
     sample_parts,
     silhouette_views,
 )
-from worker.pipeline.lift import ImageView, VisualHullConfig
+from worker.pipeline.lift import ImageView, LiftResult, VisualHullConfig
 from worker.pipeline.lift.visual_hull import VisualHullLifter
 from worker.pipeline.retrieve import apply_transform
 from worker.pipeline.samples import chair, chair_boxes, sample_surface, write_ply
@@ -129,14 +130,21 @@ def _apron_table() -> list[MeshData]:
 FRONT_TOP_LEFT = [VIEWS["front"], VIEWS["top"], VIEWS["left"]]
 
 
-def _lifted(meshes: list[MeshData]) -> PointCloud:
+def _lifted(meshes: list[MeshData], resolution: int = 64) -> PointCloud:
     """What image guidance of ``meshes`` (front, top and left, with their cameras) lifts
     to with visual_hull: its surface sampled, with normals."""
-    return sample_parts([_carved(silhouette_views(meshes, FRONT_TOP_LEFT))], 8192, seed=3)
+    views = silhouette_views(meshes, FRONT_TOP_LEFT)
+    surface = _lift(resolution)(views).world_surface()
+    return sample_parts([surface], 8192, seed=3)
 
 
-def _carved(views: list[ImageView]) -> MeshData:
-    return VisualHullLifter(VisualHullConfig()).lift_images(views, 0).world_surface()
+def _lift(resolution: int = 64) -> Callable[[list[ImageView]], LiftResult]:
+    lifter = VisualHullLifter(VisualHullConfig(resolution=resolution))
+    return lambda views: lifter.lift_images(views, 0)
+
+
+def _scaled(meshes: list[MeshData], scale: float, shift: float = 0.0) -> list[MeshData]:
+    return [MeshData(m.vertices * scale + shift, m.faces) for m in meshes]
 
 
 def test_the_base_hull_explains_what_no_silhouette_carves() -> None:
@@ -148,12 +156,10 @@ def test_the_base_hull_explains_what_no_silhouette_carves() -> None:
     guidance = _lifted(table)
     before = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0)
     assert before.residual_share > 0.1
-    hull = base_hull(
-        table, FRONT_TOP_LEFT, lambda v: VisualHullLifter(VisualHullConfig()).lift_images(v, 0)
-    )
-    assert len(hull) == 16384
+    hull = base_hull(table, FRONT_TOP_LEFT, _lift())
+    assert hull is not None and len(hull) == 16384
     after = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0, hull=hull)
-    assert after.residual_share < 0.01
+    assert after.hull_used and after.residual_share < 0.01
     top = 0.37  # the table top's upper face, normalized
     vase = _box_mesh((-0.05, top, -0.05), (0.05, top + 0.2, 0.05))  # on its middle
     guidance = _lifted([*table, vase])
@@ -166,10 +172,60 @@ def test_the_base_hull_explains_what_no_silhouette_carves() -> None:
     assert np.count_nonzero(alone.residual & ~on_vase) > 500  # which the hull explains
 
 
-def test_a_base_hull_of_nothing_is_empty() -> None:
-    lift = lambda v: VisualHullLifter(VisualHullConfig()).lift_images(v, 0)  # noqa: E731
-    assert base_hull([], FRONT_TOP_LEFT, lift).shape == (0, 3)
-    assert base_hull(_apron_table(), [], lift).shape == (0, 3)
+def test_a_base_hull_of_nothing_is_none() -> None:
+    assert base_hull([], FRONT_TOP_LEFT, _lift()) is None
+    assert base_hull(_apron_table(), [], _lift()) is None
+    flat = [MeshData(m.vertices * [1.0, 0.0, 1.0], m.faces) for m in _apron_table()]
+    assert base_hull(flat, [VIEWS["front"]], _lift()) is None  # a line seen edge-on
+
+
+@pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1e3, 1e6), (1e-3, 0.0)])
+def test_the_hull_of_a_large_or_distant_base_explains_as_well(scale: float, shift: float) -> None:
+    """The carve kept only cells in front of each camera's eye, orthographic ones too,
+    whose eye is 2 units from the centre: a hull more than 4 units across lost its near
+    sides, and one 100 across explained nothing (guidance lifted with explicit cameras
+    of a large object was cut the same way)."""
+    table = _scaled(_apron_table(), scale, shift)
+    guidance = _lifted(table)
+    np.testing.assert_allclose(
+        np.ptp(guidance.points, axis=0), [scale, 0.74 * scale, 0.6 * scale], rtol=0.06
+    )
+    r = residual_of(
+        table,
+        guidance,
+        threshold=0.02,
+        min_points=48,
+        seed=0,
+        hull=base_hull(table, FRONT_TOP_LEFT, _lift()),
+    )
+    assert r.hull_used and r.residual_share < 0.01
+
+
+def test_a_coarse_hull_is_aligned_with_the_guidance_not_by_the_surface() -> None:
+    """At resolution 16 the lift is very fat: ICP slid the base's surface 12% of its size
+    into the fat, the hull went with it, and a third of an unchanged object was residual.
+    The hull is aligned with the guidance (like with like) instead."""
+    table = _apron_table()
+    guidance = _lifted(table, resolution=16)
+    hull = base_hull(table, FRONT_TOP_LEFT, _lift(16))
+    r = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0, hull=hull)
+    assert r.hull_used and r.residual_share < 0.01
+    np.testing.assert_allclose(r.alignment.transform, np.eye(4), atol=0.01)
+
+
+def test_a_hull_that_does_not_fit_the_guidance_is_not_used() -> None:
+    """A hull that does not fit the guidance however it is aligned (the table's, against
+    views of a chair) would explain what it happens to cover; it is left out, as if there
+    were none."""
+    table = _apron_table()
+    boxes = list(chair_boxes(0).values())
+    chair_parts = [_box_mesh(lo, hi) for lo, hi in boxes]
+    guidance = _lifted(chair_parts)
+    hull = base_hull(table, FRONT_TOP_LEFT, _lift())
+    with_off = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0, hull=hull)
+    alone = residual_of(table, guidance, threshold=0.02, min_points=48, seed=0)
+    assert not with_off.hull_used
+    np.testing.assert_array_equal(with_off.residual, alone.residual)
 
 
 # -- edit jobs ----------------------------------------------------------------------------
@@ -299,6 +355,7 @@ def test_an_image_edit_of_an_unchanged_object_adds_next_to_nothing(
         added[hull] = st.result.parts - parts
         edit = client.manifest(asset, st.result.version).edit or {}
         assert edit.get("base_hull_points") == (16384 if hull == "with" else None)
+        assert edit.get("base_hull_used") is (True if hull == "with" else None)
     assert added["with"] <= 1 and added["without"] >= 4
 
 

@@ -208,29 +208,31 @@ def base_hull(
     size: int = 256,
     samples: int = 16384,
     seed: int = 0,
-) -> FloatArray:
-    """Points (n,3) on the visual hull of the placed ``parts``, in their frame: their
+) -> PointCloud | None:
+    """The visual hull of the placed ``parts``, in their frame: their
     :func:`silhouette_views` along ``directions`` carved (or, from one view, inflated) by
-    ``lift``, the lifter that lifted the guidance; ``samples`` points, area-weighted.
-    (0,3) when there is no direction or nothing to carve."""
+    ``lift``, the lifter that lifted the guidance; ``samples`` points with normals,
+    area-weighted. None when there is no direction or nothing to carve."""
     views = silhouette_views(parts, directions, size)
     if not views:
-        return np.zeros((0, 3))
+        return None
     try:
         surface = lift(views).world_surface()
-        points, _ = sample_mesh(surface, samples, np.random.default_rng(seed))
+        points, normals = sample_mesh(surface, samples, np.random.default_rng(seed))
     except ValueError:  # silhouettes too thin to carve, or nothing left: no hull
-        return np.zeros((0, 3))
-    return points
+        return None
+    return PointCloud(points, normals)
 
 
 @dataclass(frozen=True)
 class Residual:
-    """alignment; explained, residual : (n,) bool over the guidance points."""
+    """alignment; explained, residual : (n,) bool over the guidance points; hull_used:
+    whether the base's hull explained guidance (and gave the alignment)."""
 
     alignment: Alignment
     explained: BoolArray
     residual: BoolArray
+    hull_used: bool = False
 
     @property
     def residual_share(self) -> float:
@@ -252,19 +254,31 @@ def residual_of(
     min_points: int = 48,
     seed: int = 0,
     samples: int = 4096,
-    hull: FloatArray | None = None,
+    hull: PointCloud | None = None,
 ) -> Residual:
     """The paper's steps 1–3: align the base (its placed parts) to the guidance, mask what
     it explains, drop specks. The base's dense surface samples are 4 × ``samples``.
-    ``hull``: points (k,3) in the base's frame that explain guidance too (the base's own
-    visual hull, :func:`base_hull`), moved by the same alignment."""
+
+    ``hull``: the base's own visual hull (:func:`base_hull`, in the base's frame), for
+    guidance that is a visual hull too. Then like is aligned with like: the hull onto the
+    guidance (a fat lift pulled the base's surface, by ICP, into its fat, and the hull
+    with it). Only when the hull then lies within ``threshold`` of the guidance (median)
+    does it explain guidance as well; a hull that does not fit would hide what the
+    guidance adds, so the base's surface alone is used, as without one."""
     base = sample_parts(placed_parts, samples, seed)
     diag = float(np.linalg.norm(aabb(guidance.points)[1]))
-    alignment = align_base(base, guidance, settled=threshold * diag)
+    settled = threshold * diag
+    fit: Alignment | None = None
+    if hull is not None and len(hull):
+        some = hull.subset(np.arange(min(len(hull), samples)))  # sample_mesh's order: random
+        fit = align_base(some, guidance, settled=settled)
+        if fit.residual > settled:  # the hull does not fit the guidance: not used
+            fit = None
+    alignment = fit if fit is not None else align_base(base, guidance, settled=settled)
     aligned = [place(p, alignment.transform) for p in placed_parts]
     dense = sample_parts(aligned, 4 * samples, seed + 1).points
-    if hull is not None and len(hull):
-        dense = np.concatenate([dense, apply_transform(hull, alignment.transform)])
+    if fit is not None and hull is not None:
+        dense = np.concatenate([dense, apply_transform(hull.points, alignment.transform)])
     mask = explained(guidance.points, dense, threshold)
     residual = drop_specks(guidance.points, ~mask, min_points)
-    return Residual(alignment, mask, residual)
+    return Residual(alignment, mask, residual, hull_used=fit is not None)

@@ -162,7 +162,9 @@ def carve(
     """Cells of the cube (centre ``center``, edge ``side``) inside every silhouette.
 
     masks : k × (h,w) bool; cameras : k cameras of those sizes. Returns (r,r,r) bool,
-    index (i,j,k) along world (x,y,z).
+    index (i,j,k) along world (x,y,z). A perspective camera sees only what is in front of
+    its eye; an orthographic one has no near plane (as :mod:`worker.pipeline.render` draws
+    it): its ``distance`` does not cut an object larger than it.
     """
     r = resolution
     ticks = (np.arange(r) + 0.5) / r - 0.5
@@ -175,7 +177,9 @@ def carve(
         idx = np.flatnonzero(keep)
         px, depth = cam.project(pts[idx])
         col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
-        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height) & (depth > 0)
+        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+        if cam.projection == "perspective":
+            inside &= depth > 0
         reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
         ok = np.zeros(len(idx), dtype=bool)
         ok[inside] = dist[row[inside], col[inside]] <= reach[inside]
