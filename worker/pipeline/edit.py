@@ -61,11 +61,17 @@ def sample_parts(parts: list[MeshData], n: int, seed: int) -> PointCloud:
     """n points with normals on the union of placed parts, area-weighted across parts."""
     if not parts:
         raise ValueError("the base has no parts to sample")
-    verts = np.concatenate([p.vertices for p in parts])
-    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
-    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)])
-    pts, nrm = sample_mesh(MeshData(verts, faces), n, np.random.default_rng(seed))
+    pts, nrm = sample_mesh(union(parts), n, np.random.default_rng(seed))
     return PointCloud(pts, nrm)
+
+
+def union(parts: list[MeshData]) -> MeshData:
+    """One mesh of the (non-empty list of) parts: their vertices, their faces renumbered."""
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    return MeshData(
+        np.concatenate([p.vertices for p in parts]),
+        np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)]),
+    )
 
 
 @dataclass(frozen=True)
@@ -181,11 +187,7 @@ def silhouette_views(
 
     if not parts:
         return []
-    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
-    mesh = MeshData(
-        np.concatenate([p.vertices for p in parts]),
-        np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)]),
-    )
+    mesh = union(parts)
     middle, sides = aabb(mesh.vertices)
     extent = float(np.max(sides))
     if not extent > 0:
