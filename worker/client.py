@@ -836,14 +836,21 @@ class Client:
         from worker.service import orphan_runner
 
         runner = orphan_runner(self.rt, jid)
-        if runner is not None:
-            raise Orphaned(
-                f"job {jid} will not finish: its process ({runner}) ended before it did (an "
-                "embedded job runs in the process that submitted it); submit the same "
-                "request with the same idempotency key to run it in this process, or reap "
-                "to end it",
-                job_id=jid,
-            )
+        if runner is None:
+            return
+        with self.rt.db.session() as s:
+            key = repo.get_job(s, jid).idempotency_key
+        retry = (
+            f"submit the same request with its idempotency key ({key!r}) to run it in this "
+            "process, or reap to end it"
+            if key is not None
+            else "it has no idempotency key, so a new submit makes a new job; reap ends this one"
+        )
+        raise Orphaned(
+            f"job {jid} will not finish: its process ({runner}) ended before it did (an "
+            f"embedded job runs in the process that submitted it); {retry}",
+            job_id=jid,
+        )
 
     @_answers
     def result(self, job_id: uuid.UUID | str) -> JobResult:

@@ -92,9 +92,15 @@ def test_waiting_on_a_job_whose_process_ended_says_so_at_once(
     client = Client(settings)
     request, slow, keyed = _orphans(client, home)
     unfinished = (JobState.queued, JobState.running)
+    retry = {
+        slow: "it has no idempotency key, so a new submit makes a new job; reap ends this one",
+        keyed: r"submit the same request with its idempotency key \('req-42'\) to run it",
+    }
     for job in (slow, keyed):
         t0 = time.monotonic()
-        with pytest.raises(Orphaned, match=f"job {job} will not finish: its process"):
+        with pytest.raises(
+            Orphaned, match=f"job {job} will not finish: its process .*{retry[job]}"
+        ):
             client.wait(job, timeout=60)
         with pytest.raises(Orphaned):
             list(client.events(job, timeout=60))
