@@ -477,3 +477,19 @@ def test_an_edit_of_a_version_with_no_surface_says_which_part_or_version(
         assert st.state is JobState.failed and st.error is not None
         assert re.search(says, st.error.message), st.error.message
         assert [v.number for v in client.history(asset)] == [1]
+
+
+def test_a_gltf_nested_past_the_stack_is_an_unreadable_file(client: Client) -> None:
+    """The accessor check parsed the JSON itself and let a RecursionError out: a bare
+    internal error (an HTTP 500) for a bad file."""
+    text = b'{"a":' + b"[" * 200_000 + b"]" * 200_000 + b"}"
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<I4s", len(text), b"JSON") + text
+    glb = struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+    with pytest.raises(InvalidPrompt, match=r"^deep\.glb: could not read the file as a glb mesh"):
+        client.import_mesh(glb, filename="deep.glb")
+    with pytest.raises(InvalidPrompt, match=r"^could not read glb mesh"):
+        client.upload_prompt(glb, filename="deep.glb")
+    with pytest.raises(InvalidPrompt, match="could not read"):
+        client.import_mesh(text, filename="deep.gltf")
+    assert client.assets() == []
