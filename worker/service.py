@@ -1096,16 +1096,6 @@ def adopt_orphan(rt: Runtime, job_id: uuid.UUID) -> bool:
         return repo.adopt_job(s, job_id, runner, this_runner())
 
 
-def _orphan_error(runner: str, stage: str | None) -> ErrorInfo:
-    return ErrorInfo(
-        code=ErrorCode.internal,
-        message=f"its process ({runner}) ended before the job finished (an embedded job "
-        "runs in the process that submitted it); submit it again, with a new idempotency "
-        "key, to run it",
-        stage=stage,
-    )
-
-
 def orphan_runner(rt: Runtime, job_id: uuid.UUID) -> str | None:
     """The runner of ``job_id`` if the job is an orphan (unfinished, and its embedded
     process on this host has ended: nothing will run it), else None. Changes nothing."""
@@ -1117,27 +1107,6 @@ def orphan_runner(rt: Runtime, job_id: uuid.UUID) -> str | None:
         if runner is None or JobState(job.status).finished or runner_alive(runner) is not False:
             return None
         return str(runner)
-
-
-def end_orphan(rt: Runtime, job_id: uuid.UUID) -> str | None:
-    """End ``job_id`` now if it is an orphan (:func:`orphan_runner`): canceled if it was
-    asked to stop, else failed, saying so. Returns ``"canceled"`` or ``"failed"``, or None:
-    not an orphan, or another process adopted it or ended it first."""
-    from worker.processes import this_runner
-
-    try:
-        runner = orphan_runner(rt, job_id)
-    except NotFound:  # deleted with its asset meanwhile: nothing to end
-        return None
-    if runner is None:
-        return None
-    with rt.db.session() as s:
-        if not repo.adopt_job(s, job_id, runner, this_runner()):  # of several enders, one
-            return None
-        job = repo.get_job(s, job_id)
-        if job.cancel_requested:
-            return "canceled" if repo.cancel_job(s, job_id) else None
-        return "failed" if repo.fail_job(s, job_id, _orphan_error(runner, job.stage)) else None
 
 
 def reap(
@@ -1198,8 +1167,20 @@ def reap(
                     out.append((job_id, "canceled"))
             continue
         if job_id in lost:
-            if ended := end_orphan(rt, job_id):  # unless a retry adopted it meanwhile
-                out.append((job_id, ended))
+            from worker.processes import this_runner
+
+            info = ErrorInfo(
+                code=ErrorCode.internal,
+                message=f"its process ({lost[job_id]}) ended before the job finished (an "
+                "embedded job runs in the process that submitted it); submit it again, with "
+                "a new idempotency key, to run it",
+                stage=stage,
+            )
+            with rt.db.session() as s:  # unless a retry adopted it meanwhile
+                if repo.adopt_job(s, job_id, lost[job_id], this_runner()) and repo.fail_job(
+                    s, job_id, info
+                ):
+                    out.append((job_id, "failed"))
             continue
         if not queued and runner is not None and runner_alive(runner):
             # a running embedded job whose process, on this host, still runs it: slow, not
