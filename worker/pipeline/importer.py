@@ -35,7 +35,7 @@ from worker.pipeline.io import (
     mesh_file_problem,
     read_ply_mesh,
 )
-from worker.pipeline.sampling import surface_area
+from worker.pipeline.sampling import face_areas, surface_area
 from worker.pipeline.types import FloatArray, IntArray, MeshData
 
 #: Mesh formats import reads (by file extension).
@@ -126,23 +126,18 @@ def split_parts(
         path = Path(source)
         source = load_mesh_file(path.read_bytes(), import_format(path.name))
     if isinstance(source, trimesh.Scene):
-        named = _mesh_nodes(source)
-        for name, m, t in named:
-            if not np.all(np.isfinite(t)):
-                raise ValueError(f"scene node {name!r} has a NaN/inf transform")
-            _checked(_placed(m, t))  # where the asset will hold it
-        hidden = set(flat_nodes(source))
-        nodes = [(m, t) for name, m, t in named if name not in hidden]
-        if not nodes and named:
+        placed = _placed_nodes(source)
+        nodes = [(m, t, world) for _, m, t, world in placed if surface_area(world) > 0.0]
+        if not nodes and placed:  # every node flat (flat_nodes): nothing to make parts of
             raise ValueError("the mesh has no surface area: every triangle is degenerate")
         if len(nodes) >= 2:
-            return [(_checked(m), t) for m, t in nodes]
-        flat = [_placed(m, t) for m, t in nodes]
-        if not flat:
+            return [(_checked(m), t) for m, t, _ in nodes]
+        if not nodes:
             raise ValueError("the file holds no triangles")
+        worlds = [world for _, _, world in nodes]
         whole = MeshData(
-            np.concatenate([m.vertices for m in flat]),
-            np.concatenate(_offset_faces(flat)),
+            np.concatenate([m.vertices for m in worlds]),
+            np.concatenate(_offset_faces(worlds)),
         )
     elif isinstance(source, trimesh.Trimesh):
         whole = MeshData(
@@ -190,9 +185,8 @@ def components(
     groups.sort(key=lambda g: int(g[0]))
     sizes = np.array([len(g) for g in groups])
     by_size = np.argsort(-sizes, kind="stable")
-    tri = vertices[faces]  # (f,3,3): each component's area, summed from its faces'
-    face_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    flat = {i for i, g in enumerate(groups) if not face_area[g].sum() > 0}
+    area = face_areas(MeshData(vertices, faces))  # a component's: the sum of its faces'
+    flat = {i for i, g in enumerate(groups) if not area[g].sum() > 0}
     if len(flat) == len(groups):
         raise ValueError("the mesh has no surface area: every triangle is degenerate")
     keep = [int(i) for i in by_size if i not in flat]
@@ -255,11 +249,20 @@ def _submesh(vertices: FloatArray, faces: IntArray, face_index: IntArray) -> Mes
 def flat_nodes(scene: Any) -> list[str]:
     """The triangle-mesh nodes of ``scene`` with no surface area where the asset would hold
     them (every triangle degenerate, or a transform that scales the node flat: the usual
-    way to hide a helper object), by name: :func:`split_parts` leaves them out."""
+    way to hide a helper object), by name: :func:`split_parts` leaves them out. ValueError
+    as :func:`split_parts` raises it for a node it cannot place."""
+    return [name for name, _, _, world in _placed_nodes(scene) if not surface_area(world) > 0.0]
+
+
+def _placed_nodes(scene: Any) -> list[tuple[str, MeshData, FloatArray, MeshData]]:
+    """:func:`_mesh_nodes` with each node's geometry placed where the asset will hold it
+    (name, mesh, transform (4,4), placed mesh); ValueError for a NaN/inf transform, or a
+    placed coordinate NaN/inf or out of bounds (:func:`_checked`)."""
     out = []
     for name, mesh, transform in _mesh_nodes(scene):
-        if np.all(np.isfinite(transform)) and not surface_area(_placed(mesh, transform)) > 0.0:
-            out.append(name)
+        if not np.all(np.isfinite(transform)):
+            raise ValueError(f"scene node {name!r} has a NaN/inf transform")
+        out.append((name, mesh, transform, _checked(_placed(mesh, transform))))
     return out
 
 

@@ -9,11 +9,17 @@ from worker.pipeline.types import FloatArray, IntArray, MeshData
 _EPS = 1e-9
 
 
-def surface_area(mesh: MeshData) -> float:
-    """The total area of ``mesh``'s triangles (NaN if a vertex is not finite)."""
+def face_areas(mesh: MeshData) -> FloatArray:
+    """The area of each of ``mesh``'s triangles (f,) (NaN where a vertex is not finite)."""
     tri = mesh.vertices[mesh.faces]  # (f,3,3)
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    return 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    out: FloatArray = 0.5 * np.linalg.norm(cross, axis=1)
+    return out
+
+
+def surface_area(mesh: MeshData) -> float:
+    """The total area of ``mesh``'s triangles (NaN if a vertex is not finite)."""
+    return float(face_areas(mesh).sum())
 
 
 def sample_mesh(mesh: MeshData, n: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
