@@ -775,10 +775,10 @@ class Client:
         every ``poll`` seconds. In embedded mode, a job whose process on this host has
         ended raises :class:`~schemas.errors.Orphaned` at once (nothing will run it; the
         job is left for a retry with its idempotency key to run, or ``reap`` to end). A
-        database that stops answering
-        meanwhile (a restart, a failover) is asked again every ``poll`` seconds (at least
-        0.5) until ``timeout``: the job runs on, and its status is read when the database
-        is back. Unavailable if it is still away at the deadline.
+        database that stops answering meanwhile (a restart, a failover) is asked again
+        every ``poll`` seconds (at least 0.5) until ``timeout``: the job runs on, and its
+        status is read when the database is back. Unavailable if it is still away at the
+        deadline.
         """
         *_, last = self._watch(job_id, timeout, poll)  # the last one is finished
         return last

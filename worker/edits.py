@@ -228,9 +228,9 @@ def _base_hull(request: EditRequest, placed: list[MeshData]) -> PointCloud | Non
     directions of the guidance's known views (:func:`worker.pipeline.edit.base_hull`),
     points with normals in the asset's frame; None for other guidance, or no hull. Its
     time counts in the edit's ``align`` seconds (about that of the guidance's lift)."""
-    from worker.pipeline.cameras import VIEWS
     from worker.pipeline.edit import base_hull
     from worker.pipeline.lift import LIFTERS, lifter_for
+    from worker.pipeline.lift.views import camera_for
 
     guidance = request.guidance
     if not isinstance(guidance, ImagePrompt):
@@ -238,12 +238,9 @@ def _base_hull(request: EditRequest, placed: list[MeshData]) -> PointCloud | Non
     name = lifter_for("image", request.lifter).name
     if name != "visual_hull":
         return None
-    directions = []
-    for v in guidance.views:
-        if v.camera is not None:
-            directions.append((v.camera.azimuth, v.camera.elevation))
-        elif v.view is not None and v.view in VIEWS:  # "unknown" is a guess: not carved
-            directions.append(VIEWS[v.view])
+    # each view's direction as the lift reads it; an "unknown" view's is a guess: not used
+    cameras = [camera_for(v, 1, 1) for v in guidance.views]
+    directions = [(cam.azimuth, cam.elevation) for cam, _, known in cameras if known]
     lifter = LIFTERS.cached(name, request.lifter_config)
     return base_hull(
         placed, directions, lambda views: lifter.lift_images(views, request.seed), seed=request.seed
