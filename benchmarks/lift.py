@@ -52,16 +52,12 @@ def main() -> int:
 
     from schemas.blobs import BlobRef
     from schemas.prompts import ImagePrompt, ImageViewRef, TextPrompt
-    from worker.evaluate import find_meshes, load_mesh
+    from worker.evaluate import meshes_or_samples
     from worker.pipeline.lift.views import lift
     from worker.pipeline.render import render_views, to_png
-    from worker.pipeline.samples import SAMPLES, sample_surface
+    from worker.pipeline.samples import sample_surface
 
-    if args.meshes.is_dir():
-        meshes = {p.stem: load_mesh(p) for p in find_meshes(args.meshes)[: args.limit]}
-    else:
-        print(f"{args.meshes} not found: using the procedural samples", file=sys.stderr)
-        meshes = {name: make(0) for name, make in SAMPLES.items()}
+    meshes = meshes_or_samples(args.meshes, args.limit)
     config = {"resolution": args.resolution}
     ref = BlobRef(key="0" * 64, size=1)
 

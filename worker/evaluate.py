@@ -70,6 +70,19 @@ def find_meshes(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
 
 
+def meshes_or_samples(folder: Path, limit: int) -> dict[str, MeshData]:
+    """Name -> mesh: the first ``limit`` meshes of ``folder``, or, where it is missing (a
+    clone without ``../shared``), the project's procedural samples, said on stderr."""
+    if folder.is_dir():
+        return {p.stem: load_mesh(p) for p in find_meshes(folder)[:limit]}
+    import sys
+
+    from worker.pipeline.samples import SAMPLES
+
+    print(f"{folder} not found: using the procedural samples", file=sys.stderr)
+    return {name: make(0) for name, make in SAMPLES.items()}
+
+
 def read_part_labels(path: Path) -> tuple[np.ndarray, IntArray]:
     """A labelled PLY: points (n,3) and one integer label per distinct vertex colour."""
     import trimesh

@@ -402,3 +402,65 @@ def test_decode_views_and_lift_from_bytes() -> None:
     with pytest.raises(ValueError, match="view 2"):
         decode_views(prompt, [pngs[0], b"not an image"])
     assert set(VIEWS) == {"front", "back", "left", "right", "top", "bottom"}
+
+
+def _blobs_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A silhouette of a few discs and bars, a one-pixel line and a hole: edges at every
+    angle, parts thinner than a cell, an object touching the image's edge."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    mask = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 < (0.2 * min(h, w)) ** 2  # the middle
+    for _ in range(3):
+        cy, cx, rad = rng.uniform(0, h), rng.uniform(0, w), rng.uniform(0.05, 0.3) * min(h, w)
+        mask |= (yy - cy) ** 2 + (xx - cx) ** 2 < rad**2
+    r0, c0 = rng.integers(0, h), rng.integers(0, w)
+    mask[r0, :] = True  # a line a pixel thin, from edge to edge
+    mask[: h // 3, c0 : c0 + max(1, w // 10)] = True
+    cy, cx = 0.4 * h, 0.6 * w  # a hole off the middle
+    mask[(yy - cy) ** 2 + (xx - cx) ** 2 < (0.06 * min(h, w)) ** 2] = False
+    return mask
+
+
+def _random_camera(rng: np.random.Generator, perspective: bool) -> Camera:
+    h, w = int(rng.integers(24, 90)), int(rng.integers(24, 90))
+    az, el = float(rng.uniform(-180, 180)), float(rng.uniform(-89, 89))
+    centre = tuple(float(c) for c in rng.normal(0, 0.1, 3))
+    if perspective:  # from far and narrow to inside the cube (cells behind the eye)
+        return Camera(
+            w, h, az, el, "perspective", fov_deg=float(rng.uniform(10, 120)),
+            distance=float(rng.uniform(0.3, 6.0)), center=centre,
+        )  # fmt: skip
+    return Camera(w, h, az, el, ortho_scale=float(rng.uniform(0.4, 3.0)), center=centre)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_block_carve_is_the_cell_by_cell_carve(seed: int) -> None:
+    """Deciding blocks of cells whole (dropped in one view, kept in all) gives exactly the
+    cells the cell-by-cell test keeps: orthographic and perspective views at random
+    angles, eyes inside the cube, grids not a power of two, blocks larger than the grid."""
+    from worker.pipeline.lift.visual_hull import carve
+
+    rng = np.random.default_rng(seed)
+    views = int(rng.integers(2, 5))
+    cams = [_random_camera(rng, perspective=bool(seed % 2 and n % 2 == 0)) for n in range(views)]
+    masks = [_blobs_mask(rng, c.height, c.width) for c in cams]
+    r = int(rng.choice([16, 23, 37, 48]))
+    center, side = rng.normal(0, 0.05, 3), float(rng.uniform(0.8, 2.5))
+    cell_by_cell = carve(masks, cams, r, center, side, block=1)
+    assert 0 < cell_by_cell.sum() < r**3  # the views cut something, and keep something
+    for block in (4, 16, 64):
+        np.testing.assert_array_equal(
+            carve(masks, cams, r, center, side, block=block), cell_by_cell
+        )
+
+
+def test_the_block_carve_of_named_views_is_the_cell_by_cell_carve() -> None:
+    """Axis-aligned views of a box, where cell centres fall on pixel edges' rows."""
+    from worker.pipeline.lift.visual_hull import carve
+
+    box = _box((0.3, 0.6, 0.9), center=(0.05, -0.1, 0.0))
+    cams = [Camera.view(v, 64) for v in ("front", "left", "top")]
+    masks = [render(box, c, "silhouette") for c in cams]
+    for r in (32, 64):
+        want = carve(masks, cams, r, np.zeros(3), 1.0, block=1)
+        assert want.any()
+        np.testing.assert_array_equal(carve(masks, cams, r, np.zeros(3), 1.0), want)

@@ -202,34 +202,27 @@ def surface_mesh(structure: SparseStructure, relax: int = 3) -> MeshData:
     # (i,j,k) has the 8 samples (i..i+1, j..j+1, k..k+1) as corners.
     s = occ
     n = r + 1
-    corners = np.stack(
-        [
-            s[di : di + n, dj : dj + n, dk : dk + n]
-            for di in (0, 1)
-            for dj in (0, 1)
-            for dk in (0, 1)
-        ],
-        axis=-1,
-    )
-    count = corners.sum(axis=-1)
+    bits = [(di, dj, dk) for di in (0, 1) for dj in (0, 1) for dk in (0, 1)]
+    count = np.zeros((n, n, n), dtype=np.uint8)
+    for di, dj, dk in bits:
+        count += s[di : di + n, dj : dj + n, dk : dk + n]
     active = (count > 0) & (count < 8)
+    del count
     cell_ids = np.full((n, n, n), -1, dtype=np.int64)
     act = np.argwhere(active)
     cell_ids[act[:, 0], act[:, 1], act[:, 2]] = np.arange(len(act))
+    # each active dual cell's 8 corner samples, in the order of ``bits``
+    corners = [s[act[:, 0] + di, act[:, 1] + dj, act[:, 2] + dk] for di, dj, dk in bits]
 
     # initial vertex: mean of the midpoints of the dual cell's sign-changing edges
     sums = np.zeros((len(act), 3))
     hits = np.zeros(len(act))
-    bits = [(di, dj, dk) for di in (0, 1) for dj in (0, 1) for dk in (0, 1)]
     for a in range(8):
         for b in range(a + 1, 8):
             pa, pb = np.array(bits[a]), np.array(bits[b])
             if np.abs(pa - pb).sum() != 1:
                 continue
-            crossing = (
-                corners[act[:, 0], act[:, 1], act[:, 2], a]
-                != corners[act[:, 0], act[:, 1], act[:, 2], b]
-            )
+            crossing = corners[a] != corners[b]
             sums[crossing] += (pa + pb) / 2.0
             hits[crossing] += 1
     local = sums / np.maximum(hits, 1)[:, None]  # in [0,1]³ within the dual cell
@@ -269,8 +262,11 @@ def surface_mesh(structure: SparseStructure, relax: int = 3) -> MeshData:
         deg = np.bincount(edges_all[:, 0], minlength=len(act)).astype(np.float64)
         pos = act + local
         for _ in range(relax):
-            acc = np.zeros_like(pos)
-            np.add.at(acc, edges_all[:, 0], pos[edges_all[:, 1]])
+            ends = pos[edges_all[:, 1]]
+            acc = np.stack(
+                [np.bincount(edges_all[:, 0], ends[:, d], minlength=len(act)) for d in range(3)],
+                axis=1,
+            )
             mean = acc / np.maximum(deg, 1)[:, None]
             pos = np.clip(0.5 * pos + 0.5 * mean, act, act + 1.0)
     else:

@@ -12,7 +12,9 @@
    a grid over the visible region stays when its centre projects within half a cell's
    footprint of the silhouette in every view (conservative, so legs a cell thin survive).
    The carve runs twice: once over the whole visible region to find the object's box,
-   then at full resolution over the cube around that box.
+   then at full resolution over the cube around that box. Cells are decided a block at a
+   time where bounds on the block's projection settle them all (the same cells as one by
+   one; at 256³, about a tenth of the time: ``benchmarks/carve.py``).
 4. **Inflation** (a single view, views all along one axis, or a view of unknown camera,
    taken as a front view): the silhouette gets depth from its distance field. With
    ``round`` each pixel at distance D from the outline (R the largest D within about R of
@@ -156,35 +158,134 @@ def _outside_distance(mask: Mask) -> FloatArray:
     return out
 
 
+def _inside_distance(mask: Mask) -> FloatArray:
+    """(h,w) distance in pixels from each silhouette pixel to the nearest pixel off it (0
+    off it). Pixels beyond the image are not counted: a caller checks the image's edge."""
+    from scipy import ndimage
+
+    out: FloatArray = ndimage.distance_transform_edt(mask)
+    return out
+
+
+#: :func:`carve` decides cells a block of at most this many a side at a time
+CARVE_BLOCK = 16
+#: slack (pixels) for rounding where a block's bound meets a pixel's edge or a threshold
+_SLACK = 1e-6
+
+
 def carve(
-    masks: list[Mask], cameras: list[Camera], resolution: int, center: FloatArray, side: float
+    masks: list[Mask],
+    cameras: list[Camera],
+    resolution: int,
+    center: FloatArray,
+    side: float,
+    block: int = CARVE_BLOCK,
 ) -> NDArray[np.bool_]:
     """Cells of the cube (centre ``center``, edge ``side``) inside every silhouette.
 
     masks : k × (h,w) bool; cameras : k cameras of those sizes. Returns (r,r,r) bool,
-    index (i,j,k) along world (x,y,z). A perspective camera sees only what is in front of
-    its eye; an orthographic one has no near plane (as :mod:`worker.pipeline.render` draws
-    it): its ``distance`` does not cut an object larger than it.
+    index (i,j,k) along world (x,y,z). A cell stays when, in every view, its centre
+    projects into the image (and, perspective, in front of the eye: an orthographic
+    camera has no near plane, as :mod:`worker.pipeline.render` draws it) onto a pixel
+    within ``reach`` of the silhouette: half the cell's diagonal in that view's pixels,
+    plus half a pixel.
+
+    The cells are decided a block at a time (``block`` a side, halved down to single
+    cells), and the answer is exactly the cell-by-cell one: a block is dropped whole when
+    in one view every cell centre in it lands off the image or beyond its reach of the
+    silhouette, kept whole when in every view every centre lands on the silhouette, and
+    split otherwise. The bounds: with every centre in front of the eye, the block's
+    centres project inside the box of its corners' projections; the distance to the
+    silhouette (or off it) changes by at most the distance between pixels; the reach
+    is largest at the block's nearest depth. ``block=1`` tests every cell.
     """
     r = resolution
     ticks = (np.arange(r) + 0.5) / r - 0.5
-    gx, gy, gz = np.meshgrid(ticks, ticks, ticks, indexing="ij")
-    pts = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1) * side + center
-    keep = np.ones(len(pts), dtype=bool)
+    center = np.asarray(center, dtype=np.float64)
     half_diag = 0.5 * math.sqrt(3) * side / r
-    for mask, cam in zip(masks, cameras, strict=True):
-        dist = _outside_distance(mask)
-        idx = np.flatnonzero(keep)
-        px, depth = cam.project(pts[idx])
-        col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
-        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
-        if cam.projection == "perspective":
-            inside &= depth > 0
-        reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
-        ok = np.zeros(len(idx), dtype=bool)
-        ok[inside] = dist[row[inside], col[inside]] <= reach[inside]
-        keep[idx[~ok]] = False
-    return keep.reshape(r, r, r)
+    views = [
+        (cam, _outside_distance(mask), _inside_distance(mask))
+        for mask, cam in zip(masks, cameras, strict=True)
+    ]
+    occ = np.zeros((r, r, r), dtype=bool)
+    size = 1 << max(0, min(block, r).bit_length() - 1)  # a power of two ≤ block
+    axis = np.arange(0, r, size)
+    lo = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    while size > 1 and len(lo):
+        hi = np.minimum(lo + size, r) - 1  # the block's last cell per axis (clipped at r)
+        keep_all = np.zeros(len(lo), dtype=bool)
+        live = np.arange(len(lo))  # the blocks no view has dropped yet
+        if size > 2:  # a block of 2³ has as many corners as cells: test the cells
+            keep_all[:] = True
+            for cam, outside, inside in views:
+                k, d = _block_verdicts(
+                    cam, outside, inside, ticks, lo[live], hi[live], side, center, half_diag
+                )
+                keep_all[live] &= k
+                live = live[~d]
+        whole = live[keep_all[live]]
+        for a, b in zip(lo[whole], hi[whole], strict=True):
+            occ[a[0] : b[0] + 1, a[1] : b[1] + 1, a[2] : b[2] + 1] = True
+        split = lo[live[~keep_all[live]]]
+        size //= 2
+        offsets = np.array([(i, j, k) for i in (0, size) for j in (0, size) for k in (0, size)])
+        lo = (split[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+        lo = lo[(lo < r).all(axis=1)]
+    if len(lo):  # single cells: the test itself
+        pts = ticks[lo] * side + center
+        keep = np.ones(len(pts), dtype=bool)
+        for cam, outside, _ in views:
+            idx = np.flatnonzero(keep)
+            px, depth = cam.project(pts[idx])
+            col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
+            inside_img = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+            if cam.projection == "perspective":
+                inside_img &= depth > 0
+            reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
+            ok = np.zeros(len(idx), dtype=bool)
+            ok[inside_img] = outside[row[inside_img], col[inside_img]] <= reach[inside_img]
+            keep[idx[~ok]] = False
+        occ[tuple(lo[keep].T)] = True
+    return occ
+
+
+def _block_verdicts(
+    cam: Camera,
+    outside: FloatArray,
+    inside: FloatArray,
+    ticks: FloatArray,
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+    side: float,
+    center: FloatArray,
+    half_diag: float,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """For blocks of cells ``lo``..``hi`` (n,3) index, inclusive, in one view: (every cell
+    passes, every cell fails), each (n,) bool; both False where the bounds cannot tell."""
+    n = len(lo)
+    corners = np.stack(
+        [np.where(np.array(c, dtype=bool), hi, lo) for c in np.ndindex(2, 2, 2)], axis=1
+    )  # (n,8,3)
+    px, depth = cam.project((ticks[corners] * side + center).reshape(-1, 3))
+    px, depth = px.reshape(n, 8, 2), depth.reshape(n, 8)
+    nearest = depth.min(axis=1)
+    # depth is linear, so the corners bound it; in front of the eye, a convex set projects
+    # into the hull of its corners' projections (orthographic: always)
+    front = nearest > 0 if cam.projection == "perspective" else np.ones(n, dtype=bool)
+    first = np.floor(px.min(axis=1) - _SLACK).astype(np.int64)  # (n,2) col,row
+    last = np.floor(px.max(axis=1) + _SLACK).astype(np.int64)
+    size = np.array([cam.width, cam.height])
+    in_image = (first >= 0).all(axis=1) & (last < size).all(axis=1)
+    a, b = np.maximum(first, 0), np.minimum(last, size - 1)  # the part in the image
+    seen = (a <= b).all(axis=1)
+    mid = np.clip((a + b) // 2, a, b)
+    radius = np.sqrt((np.maximum(mid - a, b - mid) ** 2).sum(axis=1))
+    col, row = np.clip(mid[:, 0], 0, cam.width - 1), np.clip(mid[:, 1], 0, cam.height - 1)
+    footprint = np.maximum(cam.pixel_footprint(np.where(front, nearest, 1.0)), 1e-12)
+    reach = half_diag / footprint + 0.5
+    off = outside[row, col] - radius > reach + _SLACK
+    on = inside[row, col] - radius > _SLACK
+    return front & in_image & on, front & (~seen | off)
 
 
 def _visible_half_extent(cam: Camera) -> float:
