@@ -464,3 +464,53 @@ def test_the_block_carve_of_named_views_is_the_cell_by_cell_carve() -> None:
         want = carve(masks, cams, r, np.zeros(3), 1.0, block=1)
         assert want.any()
         np.testing.assert_array_equal(carve(masks, cams, r, np.zeros(3), 1.0), want)
+
+
+@pytest.mark.parametrize("mode", ["round", "extrude"])
+@pytest.mark.parametrize("label", sorted(VIEWS))
+def test_an_inflated_view_projects_back_onto_its_silhouette(label: str, mode: str) -> None:
+    """From every named view (each turns the image's axes to other world axes, some
+    mirrored), the inflated cells seen through the same camera cover the silhouette, an
+    L off the image's centre, and stay on it."""
+    from scipy import ndimage
+
+    from worker.pipeline.lift.visual_hull import inflate
+
+    mask = np.zeros((60, 48), bool)
+    mask[8:50, 6:20] = True  # the L's stem, left of centre
+    mask[38:50, 6:40] = True  # its foot, low
+    cam = Camera.view(label, 48, 60)
+    r = 40
+    occ, (centre, scale) = inflate(mask, cam, r, mode)
+    cells = np.argwhere(occ)
+    px, _ = cam.project(np.asarray(centre) + scale * ((cells + 0.5) / r - 0.5))
+    col, row = np.floor(px[:, 0]).astype(int), np.floor(px[:, 1]).astype(int)
+    assert ndimage.binary_dilation(mask)[row, col].all()  # on it, to a pixel
+    hit = np.zeros_like(mask)
+    hit[row, col] = True
+    covered = ndimage.binary_dilation(hit, iterations=2) & mask
+    assert covered.sum() >= 0.95 * mask.sum()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fill_holes_is_scipys(seed: int) -> None:
+    """Two hollow boxes in noise (none for even seeds): one sealed but for a gap at its
+    corner that meets its inside only diagonally (face-to-face paths do not pass it), one
+    with a tunnel to the grid's border. The fill is scipy's."""
+    from scipy import ndimage
+
+    from worker.pipeline.lift.sparse import fill_holes
+
+    rng = np.random.default_rng(seed)
+    occ = rng.random((30, 31, 29)) < 0.15 * (seed % 2)
+    occ[3:15, 3:15, 3:15] = True
+    occ[5:13, 5:13, 5:13] = False
+    occ[3, 3, 3] = occ[4, 4, 4] = False  # the diagonal gap
+    occ[16:28, 16:28, 2:27] = True
+    occ[18:26, 18:26, 4:25] = False
+    occ[20, 20, 25:] = False  # the tunnel
+    filled = fill_holes(occ)
+    np.testing.assert_array_equal(filled, ndimage.binary_fill_holes(occ))
+    if seed % 2 == 0:
+        assert filled[8, 8, 8] and filled[4, 4, 4] and not filled[3, 3, 3]
+        assert not filled[22, 22, 10]

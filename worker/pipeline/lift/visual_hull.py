@@ -364,24 +364,33 @@ def inflate(
     px_per_cell = longest / cells
     # world frame of the view: image right, image up, towards the camera (cell units)
     ticks = (np.arange(r) + 0.5) - r / 2  # cell centres, in cells, centred
-    a, b, c = np.meshgrid(ticks, ticks, ticks, indexing="ij")  # along right, up, towards
+    # a cell (a, b, c) along (right, up, towards) of the view: its pixel is (a, b)'s, its
+    # depth c; so the grid is the (r,r) image of depths, swept along c
+    a, b = np.meshgrid(ticks, ticks, indexing="ij")
     col = np.floor(a * px_per_cell + w_px / 2).astype(np.int64)
     row = np.floor(h_px / 2 - b * px_per_cell).astype(np.int64)
     valid = (col >= 0) & (col < w_px) & (row >= 0) & (row < h_px)
     depth_here = np.zeros(a.shape)
     depth_here[valid] = half[row[valid], col[valid]]
-    occ_view = valid & (np.abs(c * px_per_cell) <= depth_here) & (depth_here > 0)
-    # (right, up, towards) axes of the view -> world (x, y, z) cell indices
+    seen = valid & (depth_here > 0)
+    # (right, up, towards) axes of the view -> world (x, y, z): a signed permutation
     right, up, d = camera.basis()
     basis = np.round(np.stack([right, up, d])).astype(np.int64)  # rows: view axes in world
-    if not (np.abs(basis).sum(axis=1) == 1).all():
+    if not ((np.abs(basis).sum(axis=1) == 1).all() and (np.abs(basis).sum(axis=0) == 1).all()):
         raise ValueError("inflation needs a view along a world axis")
-    idx = np.argwhere(occ_view)
-    centred = idx - (r - 1) / 2
-    world = centred @ basis + (r - 1) / 2
-    out = np.zeros((r, r, r), dtype=bool)
-    wi = np.rint(world).astype(np.int64)
-    out[wi[:, 0], wi[:, 1], wi[:, 2]] = True
+    world = np.abs(basis).argmax(axis=1)  # view axis v is world axis world[v]
+    sign = basis[np.arange(3), world]
+    # the image's two axes turned to their world axes, then the depth swept along the third
+    flip = tuple(v for v in (0, 1) if sign[v] < 0)
+    seen, depth_here = (np.flip(x, axis=flip) if flip else x for x in (seen, depth_here))
+    if world[0] > world[1]:
+        seen, depth_here = seen.T, depth_here.T
+    along = np.abs(ticks * px_per_cell)[:: int(sign[2])]
+    shape = [1, 1, 1]
+    shape[world[2]] = r
+    out = np.expand_dims(seen, int(world[2])) & (
+        along.reshape(shape) <= np.expand_dims(depth_here, int(world[2]))
+    )
     # the grid's centre sits on the crop's centre pixel, in the plane through camera.center
     centre_px = np.array([[cols.min() + w_px / 2, rows.min() + h_px / 2]])
     centre = camera.unproject(centre_px, np.array([camera.distance]))[0]
