@@ -511,6 +511,71 @@ def test_fill_holes_is_scipys(seed: int) -> None:
     occ[20, 20, 25:] = False  # the tunnel
     filled = fill_holes(occ)
     np.testing.assert_array_equal(filled, ndimage.binary_fill_holes(occ))
+    plane = occ[:, :, 10]  # any rank
+    np.testing.assert_array_equal(fill_holes(plane), ndimage.binary_fill_holes(plane))
     if seed % 2 == 0:
         assert filled[8, 8, 8] and filled[4, 4, 4] and not filled[3, 3, 3]
         assert not filled[22, 22, 10]
+
+
+def test_a_point_projects_the_same_alone_or_in_a_batch() -> None:
+    """A matrix product rounds a batch of one differently: a cell centre on a pixel's edge
+    fell on either side of it, so the carve's answer for a cell depended on which cells
+    were tested with it."""
+    ticks = (np.arange(17) + 0.5) / 17 - 0.5
+    pts = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).reshape(-1, 3)
+    for az, el in ((45.0, 0.0), (45.0, 35.26), (30.0, 0.0), (135.0, 0.0)):
+        for projection in ("orthographic", "perspective"):
+            cam = Camera(64, 64, az, el, projection)  # type: ignore[arg-type]
+            px, depth = cam.project(pts)
+            for i in range(0, len(pts), 7):
+                one_px, one_depth = cam.project(pts[i : i + 1])
+                assert one_px[0].tolist() == px[i].tolist() and one_depth[0] == depth[i]
+
+
+def _rounding_edge(case: str) -> tuple[list[np.ndarray], list[Camera], int, np.ndarray, float]:
+    """(masks, cameras, r, centre, side) of a carve that floating point decides."""
+    if case == "lone cell on an image edge":
+        lone = np.zeros((16, 16), bool)
+        lone[3, 12] = True  # keeps one column of cells
+        edge = (460.54833995938884, 0.0, -444.5483399593921)
+        cams = [
+            Camera(16, 16, 0.0, 0.0, ortho_scale=32.0, center=(-0.5, -0.5, 0.0)),
+            Camera(64, 64, 45.0, 0.0, ortho_scale=1280.0, center=edge),
+        ]
+        return [lone, np.ones((64, 64), bool)], cams, 17, np.zeros(3), 17.0
+    if case == "nearer the eye than the clamp":
+        dot = np.zeros((64, 64), bool)
+        dot[54, 62] = True
+        eye = (-0.4682943377600839, 1.8531341380829762, -0.5887225827954191)
+        az, el = 38.500193750643604, -67.90585454540974
+        near = Camera(64, 64, az, el, "perspective", fov_deg=150.0, center=eye)
+        centre = np.array([-8.016355968205764e-13, 1.7596552383867559e-12, -3.2796496860070653e-12])
+        return [dot], [near], 16, centre, 3.951717352446625e-12
+    wide = Camera(2048, 2048, 0.0, 0.0, "perspective", center=(0.0, 0.0, -2.0))  # eye at 0
+    beyond = np.array([0.0, 0.0, np.nextafter(-4687.5, -np.inf)])  # nearest cells 1 ulp away
+    return [np.ones((2048, 2048), bool)], [wide], 16, beyond, 1.0e4
+
+
+@pytest.mark.parametrize(
+    "case", ["lone cell on an image edge", "nearer the eye than the clamp", "pixels past 2^63"]
+)
+def test_the_block_carve_holds_at_rounding_edges(case: str) -> None:
+    """Where floating point, not geometry, decides: a lone cell on an oblique view's image
+    edge; a block nearer a perspective eye than the depth the projection clamps to; and a
+    block whose corners project to pixels past 2⁶³ (an int64 cast made them negative, and
+    the block, though mostly in the image, was dropped)."""
+    from worker.pipeline.lift.visual_hull import carve
+
+    masks, cameras, r, center, side = _rounding_edge(case)
+    want = carve(masks, cameras, r, center, side, block=1)
+    assert want.any()
+    np.testing.assert_array_equal(carve(masks, cameras, r, center, side), want)
+
+
+@pytest.mark.parametrize("block", [0, -16, 2.5, True])
+def test_a_carve_block_is_a_whole_number(block: object) -> None:
+    from worker.pipeline.lift.visual_hull import carve
+
+    with pytest.raises(ValueError, match="block must be an integer"):
+        carve([np.ones((8, 8), bool)], [Camera(8, 8)], 16, np.zeros(3), 1.0, block=block)  # type: ignore[arg-type]

@@ -116,14 +116,21 @@ class Camera:
         """World points (n,3) -> (pixels (n,2) float as (col, row), depth (n,) float).
 
         Depth is the distance along the viewing direction from the eye (larger = farther);
-        perspective points behind the camera get depth ≤ 0 and meaningless pixels.
+        perspective points behind the camera get depth ≤ 0 and meaningless pixels. Each
+        point's answer depends on that point alone, to the last bit: not on the others
+        projected with it (a matrix product rounds a batch of one differently).
         """
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (n,3), got {points.shape}")
         right, up, d = self.basis()
         rel = points - self.eye
-        x, y, z = rel @ right, rel @ up, rel @ (-d)
+
+        def along(axis: FloatArray) -> FloatArray:
+            out: FloatArray = rel[:, 0] * axis[0] + rel[:, 1] * axis[1] + rel[:, 2] * axis[2]
+            return out
+
+        x, y, z = along(right), along(up), along(-d)
         cx, cy = self.width / 2, self.height / 2
         if self.projection == "orthographic":
             s = self._pixel_size()

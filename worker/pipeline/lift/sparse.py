@@ -167,17 +167,16 @@ def voxelize(
 
 
 def fill_holes(occ: BoolGrid) -> BoolGrid:
-    """(r,r,r) bool -> the same with every empty cell filled that no face-to-face path of
-    empty cells joins to the grid's border: ``scipy.ndimage.binary_fill_holes``, by one
-    labelling of the empty cells instead of a dilation run until nothing changes (a third
-    of the time at 256³)."""
+    """A bool grid (any rank) -> the same with every empty cell filled that no path of
+    empty cells, face to face, joins to the grid's border: ``scipy.ndimage.binary_fill_holes``
+    by one labelling of the empty cells instead of a dilation run until nothing changes (a
+    third of the time at 256³)."""
     from scipy import ndimage
 
     labels, count = ndimage.label(~occ)  # face-connected, as binary_fill_holes spreads
-    faces = (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1])
     outside = np.zeros(count + 1, dtype=bool)
-    for face in faces:
-        outside[face.ravel()] = True
+    for axis in range(labels.ndim):
+        outside[np.take(labels, [0, -1], axis=axis).ravel()] = True
     outside[0] = False  # label 0: the occupied cells
     out: BoolGrid = ~outside[labels]
     return out

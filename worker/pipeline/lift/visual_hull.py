@@ -160,7 +160,8 @@ def _outside_distance(mask: Mask) -> FloatArray:
 
 def _inside_distance(mask: Mask) -> FloatArray:
     """(h,w) distance in pixels from each silhouette pixel to the nearest pixel off it (0
-    off it). Pixels beyond the image are not counted: a caller checks the image's edge."""
+    off it). Only pixels of the image count as off it (a mask with none is measured to one
+    scipy places beyond the image): a caller checks the image's edge itself."""
     from scipy import ndimage
 
     out: FloatArray = ndimage.distance_transform_edt(mask)
@@ -171,6 +172,8 @@ def _inside_distance(mask: Mask) -> FloatArray:
 CARVE_BLOCK = 16
 #: slack (pixels) for rounding where a block's bound meets a pixel's edge or a threshold
 _SLACK = 1e-6
+#: :meth:`Camera.project` divides by at least this depth: nearer, it is no perspective map
+_NEAR = 1e-12
 
 
 def carve(
@@ -197,18 +200,24 @@ def carve(
     split otherwise. The bounds: with every centre in front of the eye, the block's
     centres project inside the box of its corners' projections; the distance to the
     silhouette (or off it) changes by at most the distance between pixels; the reach
-    is largest at the block's nearest depth. ``block=1`` tests every cell.
+    is largest at the block's nearest depth. (Rounding is met by a slack of a millionth
+    of a pixel, and by a projection whose answer for a point does not depend on the
+    points projected with it.) ``block=1`` tests every cell.
     """
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ValueError(f"block must be an integer ≥ 1, not {block!r}")
     r = resolution
     ticks = (np.arange(r) + 0.5) / r - 0.5
     center = np.asarray(center, dtype=np.float64)
     half_diag = 0.5 * math.sqrt(3) * side / r
-    views = [
-        (cam, _outside_distance(mask), _inside_distance(mask))
-        for mask, cam in zip(masks, cameras, strict=True)
-    ]
+    outside = [_outside_distance(mask) for mask in masks]
+    size = 1 << (min(block, r).bit_length() - 1)  # a power of two ≤ block
+    if size == 1:  # every cell, as a grid
+        gx, gy, gz = np.meshgrid(ticks, ticks, ticks, indexing="ij")
+        pts = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1) * side + center
+        return _cells_kept(cameras, outside, pts, half_diag).reshape(r, r, r)
+    views = list(zip(cameras, outside, [_inside_distance(m) for m in masks], strict=True))
     occ = np.zeros((r, r, r), dtype=bool)
-    size = 1 << max(0, min(block, r).bit_length() - 1)  # a power of two ≤ block
     axis = np.arange(0, r, size)
     lo = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
     while size > 1 and len(lo):
@@ -217,9 +226,9 @@ def carve(
         live = np.arange(len(lo))  # the blocks no view has dropped yet
         if size > 2:  # a block of 2³ has as many corners as cells: test the cells
             keep_all[:] = True
-            for cam, outside, inside in views:
+            for cam, off_mask, on_mask in views:
                 k, d = _block_verdicts(
-                    cam, outside, inside, ticks, lo[live], hi[live], side, center, half_diag
+                    cam, off_mask, on_mask, ticks, lo[live], hi[live], side, center, half_diag
                 )
                 keep_all[live] &= k
                 live = live[~d]
@@ -232,21 +241,31 @@ def carve(
         lo = (split[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
         lo = lo[(lo < r).all(axis=1)]
     if len(lo):  # single cells: the test itself
-        pts = ticks[lo] * side + center
-        keep = np.ones(len(pts), dtype=bool)
-        for cam, outside, _ in views:
-            idx = np.flatnonzero(keep)
-            px, depth = cam.project(pts[idx])
-            col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
-            inside_img = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
-            if cam.projection == "perspective":
-                inside_img &= depth > 0
-            reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
-            ok = np.zeros(len(idx), dtype=bool)
-            ok[inside_img] = outside[row[inside_img], col[inside_img]] <= reach[inside_img]
-            keep[idx[~ok]] = False
+        keep = _cells_kept(cameras, outside, ticks[lo] * side + center, half_diag)
         occ[tuple(lo[keep].T)] = True
     return occ
+
+
+def _cells_kept(
+    cameras: list[Camera], outside: list[FloatArray], pts: FloatArray, half_diag: float
+) -> NDArray[np.bool_]:
+    """The cell test of :func:`carve`: cell centres (n,3) -> (n,) bool, True where every
+    view puts the centre in its image (perspective: in front of the eye) within reach of
+    its silhouette (``outside``: each view's distance to it)."""
+    keep = np.ones(len(pts), dtype=bool)
+    for cam, dist in zip(cameras, outside, strict=True):
+        idx = np.flatnonzero(keep)
+        px, depth = cam.project(pts[idx])
+        px = np.clip(px, -2.0, [cam.width + 2.0, cam.height + 2.0])  # off the image either way
+        col, row = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
+        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+        if cam.projection == "perspective":
+            inside &= depth > 0
+        reach = half_diag / np.maximum(cam.pixel_footprint(depth), 1e-12) + 0.5
+        ok = np.zeros(len(idx), dtype=bool)
+        ok[inside] = dist[row[inside], col[inside]] <= reach[inside]
+        keep[idx[~ok]] = False
+    return keep
 
 
 def _block_verdicts(
@@ -269,12 +288,16 @@ def _block_verdicts(
     px, depth = cam.project((ticks[corners] * side + center).reshape(-1, 3))
     px, depth = px.reshape(n, 8, 2), depth.reshape(n, 8)
     nearest = depth.min(axis=1)
-    # depth is linear, so the corners bound it; in front of the eye, a convex set projects
-    # into the hull of its corners' projections (orthographic: always)
-    front = nearest > 0 if cam.projection == "perspective" else np.ones(n, dtype=bool)
+    # depth is linear, so the corners bound it; in front of the eye (beyond the depth
+    # project clamps to), a convex set projects into the hull of its corners' projections
+    # (orthographic: always)
+    front = nearest > _NEAR if cam.projection == "perspective" else np.ones(n, dtype=bool)
+    size = np.array([cam.width, cam.height])
+    # pixels far off the image, clipped first: the box is the same where it meets the
+    # image, and an int64 cast of 1e19 is no pixel
+    px = np.clip(px, -2.0, size + 2.0)
     first = np.floor(px.min(axis=1) - _SLACK).astype(np.int64)  # (n,2) col,row
     last = np.floor(px.max(axis=1) + _SLACK).astype(np.int64)
-    size = np.array([cam.width, cam.height])
     in_image = (first >= 0).all(axis=1) & (last < size).all(axis=1)
     a, b = np.maximum(first, 0), np.minimum(last, size - 1)  # the part in the image
     seen = (a <= b).all(axis=1)
@@ -383,8 +406,8 @@ def inflate(
     # the image's two axes turned to their world axes, then the depth swept along the third
     flip = tuple(v for v in (0, 1) if sign[v] < 0)
     seen, depth_here = (np.flip(x, axis=flip) if flip else x for x in (seen, depth_here))
-    if world[0] > world[1]:
-        seen, depth_here = seen.T, depth_here.T
+    if world[0] > world[1]:  # contiguous again, so the grid swept from them is too
+        seen, depth_here = np.ascontiguousarray(seen.T), np.ascontiguousarray(depth_here.T)
     along = np.abs(ticks * px_per_cell)[:: int(sign[2])]
     shape = [1, 1, 1]
     shape[world[2]] = r
