@@ -18,6 +18,11 @@ addressed, flushed to disk before a row names a blob):
   results), the GLB and the manifest written, the version, the asset's head and the job's
   success (one statement).
 
+With ``lean`` in the request, the *lean floor*: no segmentation blob and no part blobs at
+all — each part's mesh travels in its header task's result (base64, through Redis) and
+only the GLB and the manifest are stored — the least any layout that keeps a version's
+blobs could write.
+
 Reading the prompt is not here: meshrag counts it as compute (its "load" stage). Blobs have
 the sizes of a real job's (``sizes``, from a meshrag job run before it), each made unique by
 its first 16 bytes (no write is a re-write; the rest is one random buffer made per process,
@@ -28,6 +33,7 @@ of the contract.
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import time
@@ -126,30 +132,33 @@ def plan(run: str) -> dict[str, object]:
         "attempts = attempts + 1 WHERE id = %s RETURNING request, asset_id",
         (job,),
     ).fetchone()
-    sizes = request["sizes"]
-    seg = store.put(fresh(sizes["seg"]), "application/x-npz")
+    sizes, lean = request["sizes"], bool(request.get("lean"))
+    seg = None if lean else store.put(fresh(sizes["seg"]), "application/x-npz").key
     parts, size = len(sizes["parts"]), request["batch_size"]
     conn.execute(
         "WITH p AS (INSERT INTO floor_parts (job_id, idx, batch, status) "
         "SELECT %s, i, i / %s, 'pending' FROM generate_series(0, %s - 1) AS i) "
         "UPDATE floor_jobs SET segmentation_key = %s, stage = 'generate' WHERE id = %s",
-        (job, size, parts, seg.key, job),
+        (job, size, parts, seg, job),
     )
     batches = [list(range(b, min(b + size, parts))) for b in range(0, parts, size)]
-    header = [gen.si(run, seg.key, m, [sizes["parts"][i] for i in m], parts) for m in batches]
-    chord(header)(fin.s(run, seg.key, str(asset), sizes["glb"], sizes["manifest"]))
+    header = [gen.si(run, seg, m, [sizes["parts"][i] for i in m], parts) for m in batches]
+    chord(header)(fin.s(run, seg, str(asset), sizes["glb"], sizes["manifest"]))
     return {"run": run, "batches": len(batches)}
 
 
 @app.task(name="floor.gen")
 def gen(
-    run: str, seg_key: str, members: list[int], sizes: list[int], parts: int
+    run: str, seg_key: str | None, members: list[int], sizes: list[int], parts: int
 ) -> dict[str, object]:
+    """``seg_key`` None: the lean floor (the meshes go back in the result, not stored)."""
     conn, store = _db(), _blobs()
     job = uuid.UUID(run)
-    store.get(seg_key)
-    refs = store.put_many([(fresh(n), "application/x-ply") for n in sizes])
-    keys = [r.key for r in refs]
+    meshes = [fresh(n) for n in sizes]
+    keys: list[str | None] = [None] * len(sizes)
+    if seg_key is not None:
+        store.get(seg_key)
+        keys = [r.key for r in store.put_many([(m, "application/x-ply") for m in meshes])]
     conn.execute(
         "WITH p AS (UPDATE floor_parts AS p SET status = 'done', mesh_key = v.key "
         "FROM (SELECT unnest(%s::int[]) AS idx, unnest(%s::text[]) AS key) AS v "
@@ -157,19 +166,31 @@ def gen(
         "UPDATE floor_jobs SET progress = progress + %s WHERE id = %s",
         (members, keys, job, len(members) / parts, job),
     )
+    if seg_key is None:
+        return {"status": "done", "meshes": [base64.b64encode(m).decode() for m in meshes]}
     return {"status": "done", "parts": keys}
 
 
 @app.task(name="floor.fin")
 def fin(
-    results: list[dict[str, Any]], run: str, seg_key: str, asset: str, glb: int, manifest: int
+    results: list[dict[str, Any]],
+    run: str,
+    seg_key: str | None,
+    asset: str,
+    glb: int,
+    manifest: int,
 ) -> dict[str, object]:
     conn, store = _db(), _blobs()
     job = uuid.UUID(run)
-    store.get(seg_key)
-    for result in results:
-        for key in result["parts"]:
-            store.get(key)
+    if seg_key is None:  # the lean floor: the meshes are in the results
+        for result in results:
+            for mesh in result["meshes"]:
+                base64.b64decode(mesh)
+    else:
+        store.get(seg_key)
+        for result in results:
+            for key in result["parts"]:
+                store.get(key)
     glb_ref, manifest_ref = store.put_many(
         [(fresh(glb), "model/gltf-binary"), (fresh(manifest), "application/json")]
     )

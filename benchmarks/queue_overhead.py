@@ -10,7 +10,9 @@ side by side from the same run:
 * the bare chord's wall time (its overhead: it computes nothing), and the ratio;
 * the floor chord's wall time (``benchmarks/floor_chord.py``: the bare chord plus the
   fewest durable writes the job contract needs, one commit per step, blobs of this job's
-  sizes), its ratio to the bare chord, and ours to it.
+  sizes), its ratio to the bare chord, and ours to it;
+* the lean floor's (the floor without segmentation or part blobs: part meshes in the
+  header tasks' results, only the GLB and manifest stored) and its ratio to the bare chord.
 
     .venv/bin/python benchmarks/queue_overhead.py [--runs 7] [--prompt FILE]
 """
@@ -88,6 +90,7 @@ def main() -> int:
             ours: list[dict[str, float]] = []
             bare: list[float] = []
             floor: list[float] = []
+            lean: list[float] = []
             # what the chords copy from the last meshrag job: its batches, its blobs' sizes
             shape: dict[str, Any] = {}
 
@@ -162,11 +165,12 @@ def main() -> int:
                 )
                 return end_of(f"bare:done:{run}") - t0
 
-            def run_floor() -> float:
+            def run_floor(lean: bool = False) -> float:
                 request = {
                     "prompt": prompt.blob.key,
                     "sizes": shape["sizes"],
                     "batch_size": args.batch_size,
+                    "lean": lean,
                 }
                 run = str(uuid.uuid4())
                 t0 = time.time()
@@ -182,7 +186,7 @@ def main() -> int:
             for i in range(args.warmup + args.runs):
                 # warm-up runs (not counted) load the workers and let psycopg prepare its
                 # statements (after 5 uses); meshrag's job goes first there, for its shape
-                sides = ["ours", "bare", "floor"]
+                sides = ["ours", "bare", "floor", "lean"]
                 if i >= args.warmup:
                     order.shuffle(sides)
                 got: dict[str, Any] = {}
@@ -192,11 +196,12 @@ def main() -> int:
                     elif side == "bare":
                         got[side] = run_bare()
                     else:
-                        got[side] = run_floor()
+                        got[side] = run_floor(lean=side == "lean")
                 if i >= args.warmup:
                     ours.append(got["ours"])
                     bare.append(got["bare"])
                     floor.append(got["floor"])
+                    lean.append(got["lean"])
             parts, batches = shape["parts"], shape["batches"]
 
             med = {k: statistics.median(row[k] for row in ours) for k in ours[0]}
@@ -242,14 +247,20 @@ def main() -> int:
                 f"  floor chord wall             {floor_med:8.4f}"
                 f"   {floor_med / bare_med:6.2f}x bare   (bare + the fewest durable writes)"
             )
+            lean_med = statistics.median(lean)
+            print(
+                f"  lean floor chord wall        {lean_med:8.4f}"
+                f"   {lean_med / bare_med:6.2f}x bare   (no segmentation or part blobs)"
+            )
             print(f"  our overhead / floor         {med['overhead'] / floor_med:8.2f}x")
             per_run = [
-                (o["overhead"] / b, f / b, o["overhead"] / f)
-                for o, b, f in zip(ours, bare, floor, strict=True)
+                (o["overhead"] / b, f / b, o["overhead"] / f, n / b)
+                for o, b, f, n in zip(ours, bare, floor, lean, strict=True)
             ]
-            ob, fb, of = (_spread([r[k] for r in per_run]) for k in range(3))
+            ob, fb, of, nb = (_spread([r[k] for r in per_run]) for k in range(4))
             print("  the same ratios per run, median [quartiles]:")
             print(f"    overhead / bare {ob}; floor / bare {fb}; overhead / floor {of}")
+            print(f"    lean floor / bare {nb}")
             print("  target: overhead within 2x of the bare chord")
             floor_db.close()
             return 0
