@@ -455,15 +455,19 @@ def test_the_block_carve_is_the_cell_by_cell_carve(seed: int) -> None:
 
 def test_the_block_carve_of_named_views_is_the_cell_by_cell_carve() -> None:
     """Axis-aligned views of a box, where cell centres fall on pixel edges' rows."""
-    from worker.pipeline.lift.visual_hull import carve
+    from worker.pipeline.lift.visual_hull import carve, distance_fields
 
     box = _box((0.3, 0.6, 0.9), center=(0.05, -0.1, 0.0))
     cams = [Camera.view(v, 64) for v in ("front", "left", "top")]
     masks = [render(box, c, "silhouette") for c in cams]
+    fields = distance_fields(masks)  # made once, for carves of the same masks
     for r in (32, 64):
         want = carve(masks, cams, r, np.zeros(3), 1.0, block=1)
         assert want.any()
         np.testing.assert_array_equal(carve(masks, cams, r, np.zeros(3), 1.0), want)
+        for block in (1, 16):
+            got = carve(masks, cams, r, np.zeros(3), 1.0, block, fields=fields)
+            np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.parametrize("mode", ["round", "extrude"])

@@ -168,6 +168,13 @@ def _inside_distance(mask: Mask) -> FloatArray:
     return out
 
 
+def distance_fields(masks: list[Mask]) -> list[tuple[FloatArray, FloatArray]]:
+    """Each mask's (distance to it, distance off it) (:func:`_outside_distance`,
+    :func:`_inside_distance`): what :func:`carve` reads of the masks, made once for masks
+    carved more than once."""
+    return [(_outside_distance(m), _inside_distance(m)) for m in masks]
+
+
 #: :func:`carve` decides cells a block of at most this many a side at a time
 CARVE_BLOCK = 16
 #: slack (pixels) for rounding where a block's bound meets a pixel's edge or a threshold
@@ -183,10 +190,13 @@ def carve(
     center: FloatArray,
     side: float,
     block: int = CARVE_BLOCK,
+    *,
+    fields: list[tuple[FloatArray, FloatArray]] | None = None,
 ) -> NDArray[np.bool_]:
     """Cells of the cube (centre ``center``, edge ``side``) inside every silhouette.
 
-    masks : k × (h,w) bool; cameras : k cameras of those sizes. Returns (r,r,r) bool,
+    masks : k × (h,w) bool; cameras : k cameras of those sizes; ``fields``: the masks'
+    :func:`distance_fields`, when the caller has them already. Returns (r,r,r) bool,
     index (i,j,k) along world (x,y,z). A cell stays when, in every view, its centre
     projects into the image (and, perspective, in front of the eye: an orthographic
     camera has no near plane, as :mod:`worker.pipeline.render` draws it) onto a pixel
@@ -210,13 +220,15 @@ def carve(
     ticks = (np.arange(r) + 0.5) / r - 0.5
     center = np.asarray(center, dtype=np.float64)
     half_diag = 0.5 * math.sqrt(3) * side / r
-    outside = [_outside_distance(mask) for mask in masks]
     size = 1 << (min(block, r).bit_length() - 1)  # a power of two ≤ block
-    if size == 1:  # every cell, as a grid
+    if size == 1:  # every cell, as a grid: only the distance to each mask is read
+        outside = [f[0] for f in fields] if fields else [_outside_distance(m) for m in masks]
         gx, gy, gz = np.meshgrid(ticks, ticks, ticks, indexing="ij")
         pts = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1) * side + center
         return _cells_kept(cameras, outside, pts, half_diag).reshape(r, r, r)
-    views = list(zip(cameras, outside, [_inside_distance(m) for m in masks], strict=True))
+    fields = distance_fields(masks) if fields is None else fields
+    outside = [f[0] for f in fields]
+    views = [(cam, off, on) for cam, (off, on) in zip(cameras, fields, strict=True)]
     occ = np.zeros((r, r, r), dtype=bool)
     axis = np.arange(0, r, size)
     lo = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -301,7 +313,7 @@ def _block_verdicts(
     in_image = (first >= 0).all(axis=1) & (last < size).all(axis=1)
     a, b = np.maximum(first, 0), np.minimum(last, size - 1)  # the part in the image
     seen = (a <= b).all(axis=1)
-    mid = np.clip((a + b) // 2, a, b)
+    mid = (a + b) // 2  # in the box where it is seen (elsewhere only clipped to index)
     radius = np.sqrt((np.maximum(mid - a, b - mid) ** 2).sum(axis=1))
     col, row = np.clip(mid[:, 0], 0, cam.width - 1), np.clip(mid[:, 1], 0, cam.height - 1)
     footprint = np.maximum(cam.pixel_footprint(np.where(front, nearest, 1.0)), 1e-12)
@@ -467,7 +479,8 @@ class VisualHullLifter:
             cs = [shrunk[i][1] for i in carve_views]
             half = max(_visible_half_extent(c) for c in cs)
             origin = np.mean([np.asarray(c.center, dtype=np.float64) for c in cs], axis=0)
-            coarse = carve(ms, cs, r, origin, 2 * half)
+            fields = distance_fields(ms)  # both carves read them
+            coarse = carve(ms, cs, r, origin, 2 * half, fields=fields)
             if not coarse.any():
                 raise ValueError(
                     "the views' silhouettes do not intersect: nothing is left after carving"
@@ -475,7 +488,7 @@ class VisualHullLifter:
                 )
             center, longest = _box_of(coarse, origin, 2 * half)
             side = longest * r / (r - 2)  # one free cell each side
-            occ = carve(ms, cs, r, center, side)
+            occ = carve(ms, cs, r, center, side, fields=fields)
             method = "carve"
             placement = (tuple(float(c) for c in center), side)
         else:
